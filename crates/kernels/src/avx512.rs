@@ -1,0 +1,278 @@
+//! The AVX-512 f32 kernel (also the bf16 path of CPUs with AVX-512 but no
+//! AMX, which feeds it bf16-rounded weights and activations).
+//!
+//! Design (GotoBLAS-style, sized for Sapphire Rapids: 32 zmm registers,
+//! 48 KiB L1d, 2 MiB L2):
+//! - weights packed once into column panels of `NR = 32` (two zmm) x all of
+//!   K, `[panel][k][32]`, zero padded past `n`;
+//! - activations packed per call into row blocks of `MR = 12`,
+//!   `[block][k][12]`, so the micro-kernel broadcasts from one pointer;
+//! - micro-kernel: 12 x 32 accumulators (24 zmm), one FMA chain per output
+//!   element and K block, in k order, then added to the running sum;
+//! - K blocked by `KC = 256` (a 32 KiB weight micro-panel stays in L1 while
+//!   all row blocks pass over it), rows blocked by `MC = 192`.
+//!
+//! Each output element is computed by exactly one thread as the same sum
+//! `((b + S_0) + S_1) + ...` of K-block FMA chains `S_i`, so results are
+//! identical for every thread count.
+
+use crate::bf16::round_to_bf16;
+use crate::scratch::AVec;
+#[cfg(target_arch = "x86_64")]
+use crate::util::{div_ceil, partition, split, SendPtr};
+#[cfg(target_arch = "x86_64")]
+use crate::Pool;
+
+pub(crate) const MR: usize = 12;
+pub(crate) const NR: usize = 32;
+#[cfg(target_arch = "x86_64")]
+const KC: usize = 256;
+#[cfg(target_arch = "x86_64")]
+const MC: usize = 16 * MR;
+
+/// Packs `w` (`[k, n]` row-major) into `[panel][k][NR]`, optionally rounding
+/// every weight to bf16 first.
+pub(crate) fn pack_weights(w: &[f32], k: usize, n: usize, round: bool) -> AVec<f32> {
+    let panels = n.div_ceil(NR);
+    let mut packed = AVec::<f32>::zeroed(panels * k * NR);
+    let dst = packed.as_mut_slice();
+    for p in 0..k {
+        let row = &w[p * n..(p + 1) * n];
+        for (jp, cols) in row.chunks(NR).enumerate() {
+            let base = (jp * k + p) * NR;
+            for (d, &v) in dst[base..base + cols.len()].iter_mut().zip(cols) {
+                *d = if round { round_to_bf16(v) } else { v };
+            }
+        }
+    }
+    packed
+}
+
+/// Computes `out = x @ w + bias` with the packed weights on the pool.
+/// `bias` is padded to a multiple of `NR`; `round` rounds activations to bf16
+/// while packing them.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn forward(
+    packed: &AVec<f32>,
+    bias: &[f32],
+    k: usize,
+    n: usize,
+    x: &[f32],
+    m: usize,
+    out: &mut [f32],
+    pool: &Pool,
+    round: bool,
+) {
+    let blocks = div_ceil(m, MR);
+    let panels = div_ceil(n, NR);
+    let mut scratch = pool.lock_scratch();
+    let apack = SendPtr::new(scratch.a.ensure(blocks * k * MR * 4) as *mut f32);
+    let xs = SendPtr::from_const(x.as_ptr());
+    let outp = SendPtr::new(out.as_mut_ptr());
+    let bp = SendPtr::from_const(packed.as_ptr());
+    let biasp = SendPtr::from_const(bias.as_ptr());
+    let barrier = pool.barrier();
+    pool.run(|part, parts| {
+        // Phase 1: each part packs its share of the row blocks.
+        for blk in split(blocks, parts, part) {
+            // SAFETY: block `blk` of the scratch (k*MR floats) is written by
+            // this part only; x holds m*k floats (checked by the caller).
+            unsafe {
+                pack_block(xs.get(), m, k, blk, apack.get().add(blk * k * MR), round);
+            }
+        }
+        barrier.wait();
+        // Phase 2: every part reads all packed rows it needs; writes go to
+        // disjoint output tiles (its own row blocks or column panels).
+        let (rows, cols) = partition(blocks, panels, parts, part);
+        if rows.is_empty() || cols.is_empty() {
+            return;
+        }
+        // SAFETY: the CPU has AVX-512F (checked when the kernel was chosen);
+        // pointers and sizes come from checked slices.
+        unsafe {
+            compute(
+                apack.get(),
+                bp.get(),
+                biasp.get(),
+                outp.get(),
+                m,
+                k,
+                n,
+                rows,
+                cols,
+            );
+        }
+    });
+}
+
+/// Packs rows `blk*MR ..` of `x` into `[k][MR]`, zero rows past `m`.
+///
+/// # Safety
+/// `x` holds `m * k` floats, `dst` has room for `k * MR`.
+#[cfg(target_arch = "x86_64")]
+unsafe fn pack_block(x: *const f32, m: usize, k: usize, blk: usize, dst: *mut f32, round: bool) {
+    let dst = std::slice::from_raw_parts_mut(dst, k * MR);
+    for r in 0..MR {
+        let row = blk * MR + r;
+        if row < m {
+            let src = std::slice::from_raw_parts(x.add(row * k), k);
+            if round {
+                for (p, &v) in src.iter().enumerate() {
+                    dst[p * MR + r] = round_to_bf16(v);
+                }
+            } else {
+                for (p, &v) in src.iter().enumerate() {
+                    dst[p * MR + r] = v;
+                }
+            }
+        } else {
+            for p in 0..k {
+                dst[p * MR + r] = 0.0;
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn compute(
+    apack: *const f32,
+    bpack: *const f32,
+    bias: *const f32,
+    out: *mut f32,
+    m: usize,
+    k: usize,
+    n: usize,
+    blocks: std::ops::Range<usize>,
+    panels: std::ops::Range<usize>,
+) {
+    let row0 = blocks.start * MR;
+    let row1 = (blocks.end * MR).min(m);
+    let mut ic = row0;
+    while ic < row1 {
+        let mc = MC.min(row1 - ic);
+        let mut pc = 0;
+        while pc < k {
+            let kc = KC.min(k - pc);
+            for jp in panels.clone() {
+                let nv = NR.min(n - jp * NR);
+                let m0: u16 = if nv >= 16 { 0xffff } else { (1u16 << nv) - 1 };
+                let m1: u16 = if nv >= 32 {
+                    0xffff
+                } else if nv > 16 {
+                    (1u16 << (nv - 16)) - 1
+                } else {
+                    0
+                };
+                let b = bpack.add((jp * k + pc) * NR);
+                let bi = bias.add(jp * NR);
+                let mut ib = 0;
+                while ib < mc {
+                    let rows = MR.min(mc - ib);
+                    let row = ic + ib;
+                    let a = apack.add((row / MR) * k * MR + pc * MR);
+                    let c = out.add(row * n + jp * NR);
+                    ukr_dispatch(rows, kc, a, b, c, n, bi, pc == 0, m0, m1);
+                    ib += MR;
+                }
+            }
+            pc += kc;
+        }
+        ic += mc;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+#[inline]
+unsafe fn ukr_dispatch(
+    rows: usize,
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    bias: *const f32,
+    first: bool,
+    m0: u16,
+    m1: u16,
+) {
+    match rows {
+        12 => ukr::<12>(kc, a, b, c, ldc, bias, first, m0, m1),
+        11 => ukr::<11>(kc, a, b, c, ldc, bias, first, m0, m1),
+        10 => ukr::<10>(kc, a, b, c, ldc, bias, first, m0, m1),
+        9 => ukr::<9>(kc, a, b, c, ldc, bias, first, m0, m1),
+        8 => ukr::<8>(kc, a, b, c, ldc, bias, first, m0, m1),
+        7 => ukr::<7>(kc, a, b, c, ldc, bias, first, m0, m1),
+        6 => ukr::<6>(kc, a, b, c, ldc, bias, first, m0, m1),
+        5 => ukr::<5>(kc, a, b, c, ldc, bias, first, m0, m1),
+        4 => ukr::<4>(kc, a, b, c, ldc, bias, first, m0, m1),
+        3 => ukr::<3>(kc, a, b, c, ldc, bias, first, m0, m1),
+        2 => ukr::<2>(kc, a, b, c, ldc, bias, first, m0, m1),
+        1 => ukr::<1>(kc, a, b, c, ldc, bias, first, m0, m1),
+        _ => unreachable!("row count {rows} outside 1..=MR"),
+    }
+}
+
+/// `R` rows x 32 columns over `kc` steps of k.
+///
+/// # Safety
+/// AVX-512F present; `a` holds `kc * MR` floats, `b` holds `kc * NR` floats
+/// (64-byte aligned), `bias` 32 floats, and `c` rows `0..R` at stride `ldc`
+/// are writable where the masks are set.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+#[inline]
+unsafe fn ukr<const R: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    bias: *const f32,
+    first: bool,
+    m0: u16,
+    m1: u16,
+) {
+    use std::arch::x86_64::*;
+    // Each K block is summed from zero and then added to the running total
+    // (bias for the first block): blocked summation keeps the rounding error
+    // near (KC + K/KC) ulps instead of K ulps for K = 5120.
+    let mut c0 = [_mm512_setzero_ps(); R];
+    let mut c1 = [_mm512_setzero_ps(); R];
+    let mut a = a;
+    let mut b = b;
+    for _ in 0..kc {
+        let b0 = _mm512_load_ps(b);
+        let b1 = _mm512_load_ps(b.add(16));
+        for r in 0..R {
+            let av = _mm512_set1_ps(*a.add(r));
+            c0[r] = _mm512_fmadd_ps(av, b0, c0[r]);
+            c1[r] = _mm512_fmadd_ps(av, b1, c1[r]);
+        }
+        a = a.add(MR);
+        b = b.add(NR);
+    }
+    if first {
+        let b0 = _mm512_loadu_ps(bias);
+        let b1 = _mm512_loadu_ps(bias.add(16));
+        for r in 0..R {
+            c0[r] = _mm512_add_ps(c0[r], b0);
+            c1[r] = _mm512_add_ps(c1[r], b1);
+        }
+    } else {
+        for r in 0..R {
+            c0[r] = _mm512_add_ps(c0[r], _mm512_maskz_loadu_ps(m0, c.add(r * ldc)));
+            c1[r] = _mm512_add_ps(c1[r], _mm512_maskz_loadu_ps(m1, c.add(r * ldc + 16)));
+        }
+    }
+    for r in 0..R {
+        _mm512_mask_storeu_ps(c.add(r * ldc), m0, c0[r]);
+        _mm512_mask_storeu_ps(c.add(r * ldc + 16), m1, c1[r]);
+    }
+}

@@ -1,0 +1,331 @@
+//! # mgdt-kernels: the hot matmuls of the MGDT forward pass
+//!
+//! Inside step four of the engine's data flow (emulator -> preprocessing ->
+//! window -> **model** -> target-return strategy -> action -> emulator): the
+//! model's 40 weight matmuls per forward pass (per layer QKV, attention out,
+//! MLP up and down) are ~98% of a step's arithmetic. This crate does exactly
+//! those: `out[m, n] = x[m, k] @ w[k, n] + b` with weights fixed at load.
+//!
+//! - [`PackedLinear`]: one linear layer, its weights laid out once at load
+//!   for the kernel that runs it.
+//! - [`Pool`]: the persistent worker threads the kernels run on.
+//! - [`cpu_features`]: what the CPU offers and which [`Kernel`] each
+//!   [`Precision`] uses; every choice is made at run time.
+//!
+//! Kernels: [`Precision::F32`] (exact mode) runs an AVX-512 kernel where the
+//! CPU has AVX-512F, else the portable `gemm` crate. [`Precision::Bf16`]
+//! (fast mode: weights and activations rounded to bf16, f32 accumulation)
+//! runs AMX `tdpbf16ps` where the CPU has AMX and Linux grants the tile
+//! state, else computes in f32 on the bf16-rounded numbers (AVX-512 or
+//! portable), which gives AMX's numbers up to f32 summation order.
+//!
+//! ```
+//! use mgdt_kernels::{PackedLinear, Pool, Precision};
+//! let (k, n) = (3, 2);
+//! let w = [1.0, 0.0, 0.0, 1.0, 1.0, 1.0]; // [k, n] row-major
+//! let layer = PackedLinear::new(&w, Some(&[0.5, -0.5]), k, n, Precision::F32);
+//! let pool = Pool::new(2)?;
+//! let mut out = [0.0f32; 2];
+//! layer.forward(&[1.0, 2.0, 3.0], 1, &mut out, &pool);
+//! assert_eq!(out, [4.5, 4.5]);
+//! # Ok::<(), mgdt_kernels::KernelError>(())
+//! ```
+
+mod amx;
+mod avx512;
+mod bf16;
+mod cpu;
+mod pool;
+mod portable;
+mod scratch;
+mod util;
+
+use std::fmt;
+
+pub use bf16::{bf16_bits_to_f32, f32_to_bf16_bits, round_to_bf16};
+pub use cpu::{cpu_features, CpuFeatures};
+pub use pool::Pool;
+
+use scratch::AVec;
+
+/// The number format of a layer's weights and products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Precision {
+    /// f32 weights, activations and accumulation: exact mode.
+    F32,
+    /// bf16 weights and activations (rounded to nearest even), f32
+    /// accumulation: fast mode.
+    Bf16,
+}
+
+impl fmt::Display for Precision {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        })
+    }
+}
+
+/// One concrete kernel. [`PackedLinear::new`] picks the best the CPU has;
+/// [`PackedLinear::with_kernel`] forces one (tests, benchmarks).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Kernel {
+    /// f32, AVX-512F 12 x 32 register-blocked kernel.
+    F32Avx512,
+    /// f32, the `gemm` crate (AVX2/FMA, NEON or scalar, chosen by `gemm`).
+    F32Portable,
+    /// bf16 weights in AMX tile layout, `tdpbf16ps`.
+    Bf16Amx,
+    /// bf16-rounded weights and activations, multiplied by the AVX-512 f32
+    /// kernel (weights stored widened to f32).
+    Bf16Avx512,
+    /// bf16-rounded weights and activations, multiplied by `gemm` in f32.
+    Bf16Portable,
+}
+
+impl Kernel {
+    /// Every kernel, in order of preference within each precision.
+    pub const ALL: [Kernel; 5] = [
+        Kernel::F32Avx512,
+        Kernel::F32Portable,
+        Kernel::Bf16Amx,
+        Kernel::Bf16Avx512,
+        Kernel::Bf16Portable,
+    ];
+
+    /// The precision this kernel computes in.
+    pub fn precision(self) -> Precision {
+        match self {
+            Kernel::F32Avx512 | Kernel::F32Portable => Precision::F32,
+            Kernel::Bf16Amx | Kernel::Bf16Avx512 | Kernel::Bf16Portable => Precision::Bf16,
+        }
+    }
+
+    /// A short stable name (`f32-avx512`, `bf16-amx`, ...) for logs and JSON.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::F32Avx512 => "f32-avx512",
+            Kernel::F32Portable => "f32-portable",
+            Kernel::Bf16Amx => "bf16-amx",
+            Kernel::Bf16Avx512 => "bf16-avx512",
+            Kernel::Bf16Portable => "bf16-portable",
+        }
+    }
+}
+
+impl fmt::Display for Kernel {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Errors of this crate.
+#[derive(Debug, thiserror::Error)]
+pub enum KernelError {
+    /// [`PackedLinear::with_kernel`] asked for a kernel this CPU cannot run.
+    #[error("kernel {kernel} is not available on this machine: {reason}")]
+    Unsupported {
+        /// The kernel asked for.
+        kernel: Kernel,
+        /// Why it cannot run.
+        reason: &'static str,
+    },
+    /// [`Pool::new`] was asked for zero threads.
+    #[error("a kernel pool needs at least 1 thread, got 0")]
+    ZeroThreads,
+    /// The OS could not start a pool worker.
+    #[error("could not start kernel pool worker thread {index}: {source}")]
+    Spawn {
+        /// Which worker (1-based; 0 is the caller).
+        index: usize,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
+enum Weights {
+    /// `[panel][k][32]` f32 (rounded to bf16 values for `Bf16Avx512`).
+    Avx512(AVec<f32>),
+    /// `[k, n]` row-major f32 (rounded for `Bf16Portable`).
+    RowMajor(Vec<f32>),
+    /// AMX B-tile layout, bf16 bits.
+    Amx(AVec<u16>),
+}
+
+/// A linear layer `x @ w + b` with its weights packed once for one kernel.
+///
+/// Packing happens at construction; [`PackedLinear::forward`] then allocates
+/// nothing (its scratch space lives in the [`Pool`] and only grows).
+pub struct PackedLinear {
+    k: usize,
+    n: usize,
+    kernel: Kernel,
+    weights: Weights,
+    /// `n` values, zero padded to a multiple of 32 (zeros without a bias).
+    bias: Vec<f32>,
+    has_bias: bool,
+}
+
+impl fmt::Debug for PackedLinear {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("PackedLinear")
+            .field("k", &self.k)
+            .field("n", &self.n)
+            .field("kernel", &self.kernel)
+            .field("has_bias", &self.has_bias)
+            .finish()
+    }
+}
+
+impl PackedLinear {
+    /// Packs `w` (`[k, n]` row-major: the Haiku layout, `x @ w + b`) and the
+    /// optional bias `b` (`n` values) for the best kernel of `precision` on
+    /// this CPU ([`CpuFeatures::kernel_for`]).
+    ///
+    /// # Panics
+    /// If `k == 0`, `n == 0`, `w.len() != k * n` or `b.len() != n`
+    /// (programmer errors: the shapes come from the model's config).
+    pub fn new(w: &[f32], b: Option<&[f32]>, k: usize, n: usize, precision: Precision) -> Self {
+        let kernel = cpu_features().kernel_for(precision);
+        Self::build(w, b, k, n, kernel)
+    }
+
+    /// As [`PackedLinear::new`], but with an explicit kernel.
+    ///
+    /// # Errors
+    /// [`KernelError::Unsupported`] if this CPU cannot run `kernel`.
+    ///
+    /// # Panics
+    /// As [`PackedLinear::new`].
+    pub fn with_kernel(
+        w: &[f32],
+        b: Option<&[f32]>,
+        k: usize,
+        n: usize,
+        kernel: Kernel,
+    ) -> Result<Self, KernelError> {
+        cpu_features()
+            .supports(kernel)
+            .map_err(|reason| KernelError::Unsupported { kernel, reason })?;
+        Ok(Self::build(w, b, k, n, kernel))
+    }
+
+    fn build(w: &[f32], b: Option<&[f32]>, k: usize, n: usize, kernel: Kernel) -> Self {
+        assert!(
+            k > 0 && n > 0,
+            "PackedLinear needs k > 0 and n > 0, got k={k} n={n}"
+        );
+        assert_eq!(
+            w.len(),
+            k * n,
+            "PackedLinear weights: expected k*n = {k}*{n} = {} values, got {}",
+            k * n,
+            w.len()
+        );
+        if let Some(b) = b {
+            assert_eq!(
+                b.len(),
+                n,
+                "PackedLinear bias: expected n = {n} values, got {}",
+                b.len()
+            );
+        }
+        let mut bias = vec![0.0f32; n.div_ceil(32) * 32];
+        if let Some(b) = b {
+            bias[..n].copy_from_slice(b);
+        }
+        // The bias stays f32 in every precision: it is added, not multiplied.
+        let weights = match kernel {
+            Kernel::F32Avx512 => Weights::Avx512(avx512::pack_weights(w, k, n, false)),
+            Kernel::Bf16Avx512 => Weights::Avx512(avx512::pack_weights(w, k, n, true)),
+            Kernel::F32Portable => Weights::RowMajor(w.to_vec()),
+            Kernel::Bf16Portable => {
+                Weights::RowMajor(w.iter().map(|&v| round_to_bf16(v)).collect())
+            }
+            Kernel::Bf16Amx => Weights::Amx(amx::pack_weights(w, k, n)),
+        };
+        PackedLinear {
+            k,
+            n,
+            kernel,
+            weights,
+            bias,
+            has_bias: b.is_some(),
+        }
+    }
+
+    /// Input width (rows of `w`).
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Output width (columns of `w`).
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// The kernel this layer was packed for.
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
+    }
+
+    /// The precision it computes in.
+    pub fn precision(&self) -> Precision {
+        self.kernel.precision()
+    }
+
+    /// Bytes held by the packed weights (padding included).
+    pub fn weight_bytes(&self) -> usize {
+        match &self.weights {
+            Weights::Avx512(v) => v.len() * 4,
+            Weights::RowMajor(v) => v.len() * 4,
+            Weights::Amx(v) => v.len() * 2,
+        }
+    }
+
+    /// `out[m, n] = x[m, k] @ w + b`, `x` and `out` row-major and
+    /// contiguous; runs on `pool`. `m == 0` does nothing.
+    ///
+    /// Results are bitwise identical for every thread count of `pool`.
+    ///
+    /// # Panics
+    /// If `x.len() != m * k` or `out.len() != m * n`, or when called from
+    /// inside a job of `pool`.
+    pub fn forward(&self, x: &[f32], m: usize, out: &mut [f32], pool: &Pool) {
+        let (k, n) = (self.k, self.n);
+        assert_eq!(
+            x.len(),
+            m * k,
+            "PackedLinear::forward input: expected m*k = {m}*{k} = {} values, got {}",
+            m * k,
+            x.len()
+        );
+        assert_eq!(
+            out.len(),
+            m * n,
+            "PackedLinear::forward output: expected m*n = {m}*{n} = {} values, got {}",
+            m * n,
+            out.len()
+        );
+        if m == 0 {
+            return;
+        }
+        match (&self.weights, self.kernel) {
+            #[cfg(target_arch = "x86_64")]
+            (Weights::Avx512(p), kernel) => {
+                let round = kernel == Kernel::Bf16Avx512;
+                avx512::forward(p, &self.bias, k, n, x, m, out, pool, round)
+            }
+            #[cfg(target_arch = "x86_64")]
+            (Weights::Amx(p), _) => amx::forward(p, &self.bias, k, n, x, m, out, pool),
+            (Weights::RowMajor(w), kernel) => {
+                let bias = self.has_bias.then(|| &self.bias[..n]);
+                let round = kernel == Kernel::Bf16Portable;
+                portable::forward(w, bias, k, n, x, m, out, pool, round)
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => unreachable!("x86 kernels are never selected on this architecture"),
+        }
+    }
+}

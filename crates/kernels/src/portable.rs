@@ -1,0 +1,96 @@
+//! The portable fallback: the `gemm` crate (run-time dispatched AVX2/FMA,
+//! NEON or scalar kernels; it builds on every target) on row-major weights.
+//!
+//! The output is cut into a fixed grid of `CHUNK x CHUNK` blocks that does
+//! not depend on the thread count, and each block is one single-threaded
+//! `gemm` call; the parts of a job take whole blocks. So every element sees
+//! exactly the same call, and results are identical for every thread count.
+
+use crate::bf16::round_to_bf16;
+use crate::util::{div_ceil, split, SendPtr};
+use crate::Pool;
+
+const CHUNK: usize = 256;
+
+/// `out = x @ w + bias` with `w` row-major `[k, n]`; `round` rounds the
+/// activations to bf16 first (into the pool's scratch).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn forward(
+    w: &[f32],
+    bias: Option<&[f32]>,
+    k: usize,
+    n: usize,
+    x: &[f32],
+    m: usize,
+    out: &mut [f32],
+    pool: &Pool,
+    round: bool,
+) {
+    let mut scratch = pool.lock_scratch();
+    let lhs = if round {
+        SendPtr::new(scratch.a.ensure(m * k * 4) as *mut f32)
+    } else {
+        SendPtr::from_const(x.as_ptr())
+    };
+    let xs = SendPtr::from_const(x.as_ptr());
+    let wp = SendPtr::from_const(w.as_ptr());
+    let outp = SendPtr::new(out.as_mut_ptr());
+    let biasp = bias.map(|b| SendPtr::from_const(b.as_ptr()));
+    let row_chunks = div_ceil(m, CHUNK);
+    let col_chunks = div_ceil(n, CHUNK);
+    let units = row_chunks * col_chunks;
+    let barrier = pool.barrier();
+    pool.run(|part, parts| {
+        if round {
+            for row in split(m, parts, part) {
+                // SAFETY: rows are disjoint per part; sizes checked by caller.
+                unsafe {
+                    let src = std::slice::from_raw_parts(xs.get().add(row * k), k);
+                    let dst = std::slice::from_raw_parts_mut(lhs.get().add(row * k), k);
+                    for (d, &s) in dst.iter_mut().zip(src) {
+                        *d = round_to_bf16(s);
+                    }
+                }
+            }
+            barrier.wait();
+        }
+        for unit in split(units, parts, part) {
+            let r0 = (unit / col_chunks) * CHUNK;
+            let c0 = (unit % col_chunks) * CHUNK;
+            let rows = CHUNK.min(m - r0);
+            let cols = CHUNK.min(n - c0);
+            // SAFETY: output blocks are disjoint per unit; all pointers stay
+            // inside x (m*k), w (k*n), out (m*n), bias (n).
+            unsafe {
+                let dst = outp.get().add(r0 * n + c0);
+                if let Some(b) = biasp {
+                    for r in 0..rows {
+                        let d = std::slice::from_raw_parts_mut(dst.add(r * n), cols);
+                        d.copy_from_slice(std::slice::from_raw_parts(b.get().add(c0), cols));
+                    }
+                }
+                gemm::gemm(
+                    rows,
+                    cols,
+                    k,
+                    dst,
+                    1,
+                    n as isize,
+                    biasp.is_some(),
+                    lhs.get().add(r0 * k),
+                    1,
+                    k as isize,
+                    wp.get().add(c0),
+                    1,
+                    n as isize,
+                    1.0f32,
+                    1.0f32,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+        }
+    });
+}

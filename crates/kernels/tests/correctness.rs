@@ -1,0 +1,344 @@
+//! Every kernel against a naive f64 matmul on random data.
+//!
+//! Bounds (max over the output, "scale" = max |reference| of that case):
+//! - f32 kernels vs the f64 matmul of the same f32 numbers: <= 1e-5 * scale;
+//! - bf16 kernels vs the f64 matmul of the bf16-ROUNDED weights and
+//!   activations: <= 1e-5 * scale (only f32 accumulation differs);
+//! - bf16 kernels vs the unrounded f32 numbers: reported, and held to
+//!   <= 3e-2 * scale so a wrong rounding or layout still fails.
+//!
+//! The portable kernels always run; an x86 kernel the CPU lacks is skipped
+//! with a printed message.
+
+use std::sync::OnceLock;
+
+use mgdt_kernels::{cpu_features, round_to_bf16, Kernel, KernelError, PackedLinear, Pool};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const F32_TOL: f64 = 1e-5;
+const BF16_TOL: f64 = 1e-5;
+const BF16_VS_F32_TOL: f64 = 3e-2;
+
+/// (m, k, n, with bias): the model's widths (k 96/128/1280/5120, n 4 ... 3840),
+/// its row counts (1, 3, 17, 36, 116, 300 > one row block of the f32 kernel),
+/// and odd sizes that are multiples of neither 12, 16 nor 32.
+const SHAPES: &[(usize, usize, usize, bool)] = &[
+    (1, 96, 4, true),
+    (3, 128, 18, false),
+    (17, 96, 120, true),
+    (37, 300, 70, true),
+    (116, 128, 96, true),
+    (300, 96, 40, true),
+    (36, 1280, 1280, true),
+    (36, 1280, 3840, true),
+    (116, 1280, 1280, false),
+    (13, 5120, 96, true),
+];
+
+struct Case {
+    m: usize,
+    k: usize,
+    n: usize,
+    x: Vec<f32>,
+    w: Vec<f32>,
+    b: Option<Vec<f32>>,
+    /// f64 reference of the f32 numbers.
+    exact: Vec<f64>,
+    /// f64 reference of the bf16-rounded weights and activations.
+    rounded: Vec<f64>,
+}
+
+fn reference(x: &[f32], w: &[f32], b: Option<&[f32]>, m: usize, k: usize, n: usize) -> Vec<f64> {
+    let mut out = vec![0.0f64; m * n];
+    for i in 0..m {
+        let row = &mut out[i * n..(i + 1) * n];
+        if let Some(b) = b {
+            for (o, &v) in row.iter_mut().zip(b) {
+                *o = v as f64;
+            }
+        }
+        for p in 0..k {
+            let a = x[i * k + p] as f64;
+            for (o, &v) in row.iter_mut().zip(&w[p * n..(p + 1) * n]) {
+                *o += a * v as f64;
+            }
+        }
+    }
+    out
+}
+
+fn cases() -> &'static [Case] {
+    static CASES: OnceLock<Vec<Case>> = OnceLock::new();
+    CASES.get_or_init(|| {
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        SHAPES
+            .iter()
+            .map(|&(m, k, n, bias)| {
+                let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+                // Weight scale as the model's init (~1/sqrt(k)) keeps outputs O(1).
+                let s = 1.0 / (k as f32).sqrt();
+                let w: Vec<f32> = (0..k * n).map(|_| rng.random_range(-s..s)).collect();
+                let b: Option<Vec<f32>> =
+                    bias.then(|| (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect());
+                let exact = reference(&x, &w, b.as_deref(), m, k, n);
+                let xr: Vec<f32> = x.iter().map(|&v| round_to_bf16(v)).collect();
+                let wr: Vec<f32> = w.iter().map(|&v| round_to_bf16(v)).collect();
+                let rounded = reference(&xr, &wr, b.as_deref(), m, k, n);
+                Case {
+                    m,
+                    k,
+                    n,
+                    x,
+                    w,
+                    b,
+                    exact,
+                    rounded,
+                }
+            })
+            .collect()
+    })
+}
+
+fn pool(threads: usize) -> Pool {
+    Pool::new(threads).expect("start pool")
+}
+
+/// Builds `kernel` or reports why this machine cannot run it.
+fn layer(case: &Case, kernel: Kernel) -> Result<PackedLinear, KernelError> {
+    PackedLinear::with_kernel(&case.w, case.b.as_deref(), case.k, case.n, kernel)
+}
+
+fn max_rel_err(out: &[f32], reference: &[f64]) -> f64 {
+    let scale = reference
+        .iter()
+        .fold(0.0f64, |a, &v| a.max(v.abs()))
+        .max(1e-30);
+    let err = out
+        .iter()
+        .zip(reference)
+        .fold(0.0f64, |a, (&o, &r)| a.max((o as f64 - r).abs()));
+    err / scale
+}
+
+/// Runs `kernel` on every case; `false` when the machine lacks it.
+fn check_kernel(kernel: Kernel) -> bool {
+    let pool = pool(2);
+    for case in cases() {
+        let l = match layer(case, kernel) {
+            Ok(l) => l,
+            Err(e) => {
+                eprintln!("SKIPPED {kernel}: {e}");
+                return false;
+            }
+        };
+        assert_eq!(l.kernel(), kernel);
+        // Garbage in the output must be overwritten, not accumulated into.
+        let mut out = vec![f32::NAN; case.m * case.n];
+        l.forward(&case.x, case.m, &mut out, &pool);
+        let shape = format!(
+            "m={} k={} n={} bias={}",
+            case.m,
+            case.k,
+            case.n,
+            case.b.is_some()
+        );
+        match kernel.precision() {
+            mgdt_kernels::Precision::F32 => {
+                let e = max_rel_err(&out, &case.exact);
+                println!("{kernel} {shape}: max err / scale = {e:.2e}");
+                assert!(
+                    e <= F32_TOL,
+                    "{kernel} {shape}: error {e:.3e} > {F32_TOL:e} x scale"
+                );
+            }
+            mgdt_kernels::Precision::Bf16 => {
+                let e = max_rel_err(&out, &case.rounded);
+                let e_f32 = max_rel_err(&out, &case.exact);
+                println!(
+                    "{kernel} {shape}: vs rounded f64 {e:.2e}, vs unrounded f32 data {e_f32:.2e} (x scale)"
+                );
+                assert!(
+                    e <= BF16_TOL,
+                    "{kernel} {shape}: error {e:.3e} > {BF16_TOL:e} x scale"
+                );
+                assert!(
+                    e_f32 <= BF16_VS_F32_TOL,
+                    "{kernel} {shape}: error vs f32 {e_f32:.3e} > {BF16_VS_F32_TOL:e} x scale"
+                );
+            }
+        }
+    }
+    true
+}
+
+#[test]
+fn f32_portable_matches_f64_reference() {
+    assert!(
+        check_kernel(Kernel::F32Portable),
+        "the portable kernel must run everywhere"
+    );
+}
+
+#[test]
+fn bf16_portable_matches_f64_reference_of_rounded_data() {
+    assert!(
+        check_kernel(Kernel::Bf16Portable),
+        "the portable kernel must run everywhere"
+    );
+}
+
+#[test]
+fn f32_avx512_matches_f64_reference() {
+    check_kernel(Kernel::F32Avx512);
+}
+
+#[test]
+fn bf16_avx512_matches_f64_reference_of_rounded_data() {
+    check_kernel(Kernel::Bf16Avx512);
+}
+
+#[test]
+fn bf16_amx_matches_f64_reference_of_rounded_data() {
+    if !check_kernel(Kernel::Bf16Amx) {
+        eprintln!(
+            "SKIPPED bf16 AMX test: this CPU/OS has no usable AMX ({})",
+            cpu_features()
+        );
+    }
+}
+
+#[test]
+fn default_kernels_are_the_best_available() {
+    let f = cpu_features();
+    println!("{f}");
+    let expect_f32 = if f.avx512f {
+        Kernel::F32Avx512
+    } else {
+        Kernel::F32Portable
+    };
+    assert_eq!(f.f32_kernel, expect_f32);
+    let expect_bf16 = if f.amx_bf16 && f.amx_permitted {
+        Kernel::Bf16Amx
+    } else if f.avx512f {
+        Kernel::Bf16Avx512
+    } else {
+        Kernel::Bf16Portable
+    };
+    assert_eq!(f.bf16_kernel, expect_bf16);
+    let c = &cases()[0];
+    for p in [mgdt_kernels::Precision::F32, mgdt_kernels::Precision::Bf16] {
+        let l = PackedLinear::new(&c.w, c.b.as_deref(), c.k, c.n, p);
+        assert_eq!(l.kernel(), f.kernel_for(p));
+        assert_eq!(l.precision(), p);
+    }
+}
+
+/// Every output element is one thread's fixed summation, so 1 and 2 threads
+/// (and 3, more than the cores) must agree bit for bit, for every kernel.
+#[test]
+fn thread_count_does_not_change_results() {
+    let pools = [pool(1), pool(2), pool(3)];
+    for kernel in Kernel::ALL {
+        for case in cases().iter().filter(|c| c.m * c.k * c.n <= 60_000_000) {
+            let Ok(l) = layer(case, kernel) else {
+                eprintln!("SKIPPED {kernel}: not available here");
+                break;
+            };
+            let outs: Vec<Vec<f32>> = pools
+                .iter()
+                .map(|p| {
+                    let mut out = vec![0.0f32; case.m * case.n];
+                    l.forward(&case.x, case.m, &mut out, p);
+                    out
+                })
+                .collect();
+            for (t, o) in outs.iter().enumerate().skip(1) {
+                let same = o
+                    .iter()
+                    .zip(&outs[0])
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(
+                    same,
+                    "{kernel} m={} k={} n={}: {} threads differ from 1 thread",
+                    case.m,
+                    case.k,
+                    case.n,
+                    t + 1
+                );
+            }
+        }
+    }
+}
+
+/// The steady state reuses the pool's scratch: a second, smaller call after
+/// a bigger one (stale data in the buffers) must still be right.
+#[test]
+fn repeated_calls_with_shrinking_m_stay_correct() {
+    let case = cases()
+        .iter()
+        .find(|c| c.m == 300)
+        .expect("case with m=300");
+    let pool = pool(2);
+    for kernel in Kernel::ALL {
+        let Ok(l) = layer(case, kernel) else { continue };
+        let mut big = vec![0.0f32; case.m * case.n];
+        l.forward(&case.x, case.m, &mut big, &pool);
+        let m = 5;
+        let mut small = vec![0.0f32; m * case.n];
+        l.forward(&case.x[..m * case.k], m, &mut small, &pool);
+        let reference = if kernel.precision() == mgdt_kernels::Precision::F32 {
+            &case.exact
+        } else {
+            &case.rounded
+        };
+        let e = max_rel_err(&small, &reference[..m * case.n]);
+        assert!(e <= 1e-5, "{kernel}: m=5 after m=300 error {e:.3e}");
+        assert_eq!(&small[..], &big[..m * case.n], "{kernel}: rows depend on m");
+    }
+}
+
+#[test]
+fn zero_rows_is_a_no_op() {
+    let c = &cases()[0];
+    let pool = pool(2);
+    for kernel in Kernel::ALL {
+        let Ok(l) = layer(c, kernel) else { continue };
+        let mut out: [f32; 0] = [];
+        l.forward(&[], 0, &mut out, &pool);
+    }
+}
+
+#[test]
+#[should_panic(expected = "PackedLinear::forward input: expected m*k = 2*96 = 192 values, got 96")]
+fn wrong_input_length_panics_with_shapes() {
+    let c = &cases()[0];
+    let l = PackedLinear::new(&c.w, None, c.k, c.n, mgdt_kernels::Precision::F32);
+    let mut out = vec![0.0; 2 * c.n];
+    l.forward(&c.x[..96], 2, &mut out, &pool(1));
+}
+
+#[test]
+#[should_panic(expected = "PackedLinear weights: expected k*n = 3*4 = 12 values, got 11")]
+fn wrong_weight_length_panics_with_shapes() {
+    PackedLinear::new(&[0.0; 11], None, 3, 4, mgdt_kernels::Precision::Bf16);
+}
+
+#[test]
+fn unsupported_kernel_is_a_typed_error() {
+    let f = cpu_features();
+    let c = &cases()[0];
+    for kernel in Kernel::ALL {
+        match (f.supports(kernel), layer(c, kernel)) {
+            (Ok(()), Ok(_)) => {}
+            (Err(_), Err(KernelError::Unsupported { kernel: k, reason })) => {
+                assert_eq!(k, kernel);
+                assert!(!reason.is_empty());
+            }
+            (s, l) => panic!(
+                "{kernel}: supports={s:?} but with_kernel gave {:?}",
+                l.map(|_| ())
+            ),
+        }
+    }
+}

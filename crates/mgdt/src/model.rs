@@ -1,0 +1,679 @@
+//! The forward pass, one struct per block of the reference (Haiku module
+//! names in the doc comments), as `spec/mgdt.md` describes it.
+
+use candle_core::{DType, Device, Tensor, D};
+
+use crate::config::Config;
+use crate::error::{Error, Result};
+use crate::weights::{Weights, EMBED, ROOT, SEQUENCE};
+
+/// LayerNorm epsilon of the reference (Haiku's default is 1e-5 with
+/// `create_scale` and `create_offset`).
+pub const LAYER_NORM_EPS: f64 = 1e-5;
+
+/// The value masked attention logits are set to (the reference uses -1e30, not -inf).
+pub const MASK_VALUE: f64 = -1e30;
+
+/// `hk.Linear`: `y = x @ w + b`, with `w` stored `[in, out]`.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    w: Tensor,
+    b: Tensor,
+}
+
+impl Linear {
+    fn load(weights: &Weights, module: &str) -> Result<Self> {
+        Ok(Self {
+            w: weights.get(&format!("{module}/w"))?.clone(),
+            b: weights.get(&format!("{module}/b"))?.clone(),
+        })
+    }
+
+    /// Applies the layer over the last axis of `x` (any leading shape).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let inner = dims[dims.len() - 1];
+        let y = x
+            .reshape((rows, inner))?
+            .matmul(&self.w)?
+            .broadcast_add(&self.b)?;
+        let mut out = dims;
+        *out.last_mut().expect("non-empty dims") = self.w.dim(1)?;
+        Ok(y.reshape(out)?)
+    }
+
+    /// The weight matrix `[in, out]`.
+    pub fn weight(&self) -> &Tensor {
+        &self.w
+    }
+
+    /// The bias `[out]`.
+    pub fn bias(&self) -> &Tensor {
+        &self.b
+    }
+}
+
+/// `hk.LayerNorm(axis=-1, create_scale=True, create_offset=True, eps=1e-5)`.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    scale: Tensor,
+    offset: Tensor,
+}
+
+impl LayerNorm {
+    fn load(weights: &Weights, module: &str) -> Result<Self> {
+        Ok(Self {
+            scale: weights.get(&format!("{module}/scale"))?.clone(),
+            offset: weights.get(&format!("{module}/offset"))?.clone(),
+        })
+    }
+
+    /// Normalises over the last axis, then scales and offsets.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centered = x.broadcast_sub(&mean)?;
+        let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = centered.broadcast_div(&(var + LAYER_NORM_EPS)?.sqrt()?)?;
+        Ok(normed
+            .broadcast_mul(&self.scale)?
+            .broadcast_add(&self.offset)?)
+    }
+
+    /// The learned scale.
+    pub fn scale(&self) -> &Tensor {
+        &self.scale
+    }
+
+    /// The learned offset.
+    pub fn offset(&self) -> &Tensor {
+        &self.offset
+    }
+}
+
+/// `hN_attn`: multi-head attention with query/key/value projections (with
+/// bias) and the output projection `linear`.
+#[derive(Debug, Clone)]
+pub struct Attention {
+    query: Linear,
+    key: Linear,
+    value: Linear,
+    linear: Linear,
+    num_heads: usize,
+    key_size: usize,
+}
+
+impl Attention {
+    fn load(weights: &Weights, module: &str, c: &Config) -> Result<Self> {
+        Ok(Self {
+            query: Linear::load(weights, &format!("{module}/query"))?,
+            key: Linear::load(weights, &format!("{module}/key"))?,
+            value: Linear::load(weights, &format!("{module}/value"))?,
+            linear: Linear::load(weights, &format!("{module}/linear"))?,
+            num_heads: c.num_heads,
+            key_size: c.key_size,
+        })
+    }
+
+    fn heads(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, n, _) = x.dims3()?;
+        Ok(x.reshape((b, n, self.num_heads, self.key_size))?
+            .transpose(1, 2)?
+            .contiguous()?)
+    }
+
+    /// Self-attention of `x` `[B, N, d]` under `allowed` `[N, N]` (1 where a
+    /// query may see a key, 0 elsewhere).
+    pub fn forward(&self, x: &Tensor, allowed: &Tensor, masked_fill: &Tensor) -> Result<Tensor> {
+        let (b, n, _) = x.dims3()?;
+        let q = self.heads(&self.query.forward(x)?)?;
+        let k = self.heads(&self.key.forward(x)?)?;
+        let v = self.heads(&self.value.forward(x)?)?;
+        let logits = (q.matmul(&k.t()?.contiguous()?)? / (self.key_size as f64).sqrt())?;
+        // Where the mask is off the logit is *set* to MASK_VALUE, as the reference does.
+        let logits = logits.broadcast_mul(allowed)?.broadcast_add(masked_fill)?;
+        let weights = candle_nn::ops::softmax_last_dim(&logits)?;
+        let out =
+            weights
+                .matmul(&v)?
+                .transpose(1, 2)?
+                .reshape((b, n, self.num_heads * self.key_size))?;
+        self.linear.forward(&out)
+    }
+
+    /// The query, key, value and output projections.
+    pub fn projections(&self) -> [&Linear; 4] {
+        [&self.query, &self.key, &self.value, &self.linear]
+    }
+}
+
+/// `hN_mlp`: `linear` (d -> 4d), tanh-approximated GELU, `linear_1` (4d -> d).
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    linear: Linear,
+    linear_1: Linear,
+}
+
+impl Mlp {
+    fn load(weights: &Weights, module: &str) -> Result<Self> {
+        Ok(Self {
+            linear: Linear::load(weights, &format!("{module}/linear"))?,
+            linear_1: Linear::load(weights, &format!("{module}/linear_1"))?,
+        })
+    }
+
+    /// Applies the MLP over the last axis.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // candle's `gelu` is the tanh approximation the reference uses.
+        self.linear_1.forward(&self.linear.forward(x)?.gelu()?)
+    }
+
+    /// The two layers.
+    pub fn layers(&self) -> [&Linear; 2] {
+        [&self.linear, &self.linear_1]
+    }
+}
+
+/// One pre-LayerNorm transformer block: `h += attn(ln_1(h)); h += mlp(ln_2(h))`.
+#[derive(Debug, Clone)]
+pub struct Block {
+    ln_1: LayerNorm,
+    attn: Attention,
+    ln_2: LayerNorm,
+    mlp: Mlp,
+}
+
+impl Block {
+    fn load(weights: &Weights, i: usize, c: &Config) -> Result<Self> {
+        let h = format!("{SEQUENCE}/h{i}");
+        Ok(Self {
+            ln_1: LayerNorm::load(weights, &format!("{h}_ln_1"))?,
+            attn: Attention::load(weights, &format!("{h}_attn"), c)?,
+            ln_2: LayerNorm::load(weights, &format!("{h}_ln_2"))?,
+            mlp: Mlp::load(weights, &format!("{h}_mlp"))?,
+        })
+    }
+
+    /// Runs the block over `h` `[B, N, d]`.
+    pub fn forward(&self, h: &Tensor, allowed: &Tensor, masked_fill: &Tensor) -> Result<Tensor> {
+        let h = (h + self
+            .attn
+            .forward(&self.ln_1.forward(h)?, allowed, masked_fill)?)?;
+        Ok((&h + self.mlp.forward(&self.ln_2.forward(&h)?)?)?)
+    }
+
+    /// The block's parts, in order: `ln_1`, `attn`, `ln_2`, `mlp`.
+    pub fn parts(&self) -> (&LayerNorm, &Attention, &LayerNorm, &Mlp) {
+        (&self.ln_1, &self.attn, &self.ln_2, &self.mlp)
+    }
+}
+
+/// `~_embed_inputs` plus the position embeddings: frames, returns, actions and
+/// rewards to the token sequence.
+#[derive(Debug, Clone)]
+pub struct Embeddings {
+    /// The 14 x 14 stride-14 patch convolution as a matmul over flattened
+    /// `[kh, kw, in]` patches.
+    image_emb: Linear,
+    image_pos_enc: Tensor,
+    ret_embed: Tensor,
+    act_embed: Tensor,
+    rew_embed: Option<Tensor>,
+    positional_embeddings: Tensor,
+}
+
+impl Embeddings {
+    fn load(weights: &Weights, c: &Config) -> Result<Self> {
+        let patch_in = c.patch_size * c.patch_size * c.image_channels;
+        let conv = weights.get(&format!("{EMBED}/image_emb/w"))?;
+        Ok(Self {
+            image_emb: Linear {
+                w: conv.reshape((patch_in, c.d_model))?,
+                b: weights.get(&format!("{EMBED}/image_emb/b"))?.clone(),
+            },
+            image_pos_enc: weights
+                .get(&format!("{ROOT}/image_pos_enc"))?
+                .reshape((c.num_patches(), c.d_model))?,
+            ret_embed: weights.get(&format!("{EMBED}/embed/embeddings"))?.clone(),
+            act_embed: weights.get(&format!("{EMBED}/embed_1/embeddings"))?.clone(),
+            rew_embed: if c.predict_reward {
+                Some(weights.get(&format!("{EMBED}/embed_2/embeddings"))?.clone())
+            } else {
+                None
+            },
+            positional_embeddings: weights
+                .get(&format!("{ROOT}/positional_embeddings"))?
+                .clone(),
+        })
+    }
+
+    /// The learned position embedding of every token slot, `[N, d]`.
+    pub fn positional_embeddings(&self) -> &Tensor {
+        &self.positional_embeddings
+    }
+}
+
+/// A batch of windows, as flat row-major slices.
+///
+/// Shapes (B = batch, T = the model's window): `observations` u8
+/// `[B, T, H, W, C]`, `returns`, `actions` `[B, T]`, `rewards` `[B, T]`.
+#[derive(Debug, Clone, Copy)]
+pub struct Inputs<'a> {
+    /// Number of windows.
+    pub batch: usize,
+    /// Frames, `[B, T, H, W, C]` u8 (scaled by 1/255 inside the model).
+    pub observations: &'a [u8],
+    /// Returns-to-go (clipped and clamped to the return grid by the model).
+    pub returns: &'a [i32],
+    /// Actions in the full action set.
+    pub actions: &'a [i32],
+    /// Raw environment rewards (encoded by sign).
+    pub rewards: &'a [f32],
+}
+
+/// The three heads' logits for every timestep of every window.
+#[derive(Debug, Clone)]
+pub struct Outputs {
+    /// `[B, T, num_returns]`, read at each timestep's last patch slot.
+    pub return_logits: Tensor,
+    /// `[B, T, num_actions]`, read at each timestep's return slot.
+    pub action_logits: Tensor,
+    /// `[B, T, num_rewards]`, read at each timestep's action slot (absent
+    /// without `predict_reward`).
+    pub reward_logits: Option<Tensor>,
+}
+
+/// The Multi-Game Decision Transformer (`decision_transformer`).
+///
+/// ```
+/// use mgdt::{Config, Inputs, MultiGameDecisionTransformer, Weights};
+/// let config = Config::tiny();
+/// let model = MultiGameDecisionTransformer::new(&Weights::random(&config, 7)?)?;
+/// let t = config.window;
+/// let obs = vec![0u8; t * config.frame_len()];
+/// let (ret, act, rew) = (vec![0i32; t], vec![0i32; t], vec![0f32; t]);
+/// let out = model.forward(&Inputs { batch: 1, observations: &obs, returns: &ret, actions: &act, rewards: &rew })?;
+/// assert_eq!(out.action_logits.dims(), &[1, t, 18]);
+/// # Ok::<(), mgdt::Error>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct MultiGameDecisionTransformer {
+    config: Config,
+    embed: Embeddings,
+    blocks: Vec<Block>,
+    ln_f: LayerNorm,
+    ret_linear: Linear,
+    act_linear: Linear,
+    rew_linear: Option<Linear>,
+    /// `[N, N]`, 1 where a query may attend to a key.
+    allowed: Tensor,
+    /// `[N, N]`, MASK_VALUE where `allowed` is 0, else 0.
+    masked_fill: Tensor,
+    /// `[N, 1]`, 0 for the return tokens that single_return_token drops.
+    keep: Tensor,
+}
+
+impl MultiGameDecisionTransformer {
+    /// Builds the model from checked weights.
+    pub fn new(weights: &Weights) -> Result<Self> {
+        let c = weights.config().clone();
+        let blocks = (0..c.num_layers)
+            .map(|i| Block::load(weights, i, &c))
+            .collect::<Result<Vec<_>>>()?;
+        let n = c.num_tokens();
+        let keep_v = token_keep(&c);
+        let allowed_v = attention_allowed(&c);
+        let allowed = Tensor::from_vec(
+            allowed_v.iter().map(|&a| f32::from(u8::from(a))).collect(),
+            (n, n),
+            &Device::Cpu,
+        )?;
+        let masked_fill = Tensor::from_vec(
+            allowed_v
+                .iter()
+                .map(|&a| if a { 0.0 } else { MASK_VALUE as f32 })
+                .collect(),
+            (n, n),
+            &Device::Cpu,
+        )?;
+        let keep = Tensor::from_vec(
+            keep_v.iter().map(|&k| f32::from(u8::from(k))).collect(),
+            (n, 1),
+            &Device::Cpu,
+        )?;
+        Ok(Self {
+            embed: Embeddings::load(weights, &c)?,
+            blocks,
+            ln_f: LayerNorm::load(weights, &format!("{SEQUENCE}/ln_f"))?,
+            ret_linear: Linear::load(weights, &format!("{ROOT}/ret_linear"))?,
+            act_linear: Linear::load(weights, &format!("{ROOT}/act_linear"))?,
+            rew_linear: if c.predict_reward {
+                Some(Linear::load(weights, &format!("{ROOT}/rew_linear"))?)
+            } else {
+                None
+            },
+            allowed,
+            masked_fill,
+            keep,
+            config: c,
+        })
+    }
+
+    /// The model's config.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// The transformer blocks.
+    pub fn blocks(&self) -> &[Block] {
+        &self.blocks
+    }
+
+    /// Checks input shapes and ranges.
+    pub fn check_inputs(&self, x: &Inputs<'_>) -> Result<()> {
+        let c = &self.config;
+        let bt = x.batch * c.window;
+        let check = |name: &'static str, found: usize, want: usize, what: &str| {
+            if found == want {
+                Ok(())
+            } else {
+                Err(Error::Input {
+                    name,
+                    problem: format!("expected {want} values ({what}), found {found}"),
+                })
+            }
+        };
+        if x.batch == 0 {
+            return Err(Error::Input {
+                name: "observations",
+                problem: "batch must be at least 1".into(),
+            });
+        }
+        let shape = format!(
+            "[{}, {}, {}, {}, {}]",
+            x.batch, c.window, c.image_height, c.image_width, c.image_channels
+        );
+        check(
+            "observations",
+            x.observations.len(),
+            bt * c.frame_len(),
+            &shape,
+        )?;
+        let bt_shape = format!("[{}, {}]", x.batch, c.window);
+        check("returns", x.returns.len(), bt, &bt_shape)?;
+        check("actions", x.actions.len(), bt, &bt_shape)?;
+        check("rewards", x.rewards.len(), bt, &bt_shape)?;
+        if let Some(a) = x
+            .actions
+            .iter()
+            .find(|&&a| a < 0 || a as usize >= c.num_actions)
+        {
+            return Err(Error::Input {
+                name: "actions",
+                problem: format!("action {a} is outside 0..{}", c.num_actions),
+            });
+        }
+        if let Some(r) = x.rewards.iter().find(|r| !r.is_finite()) {
+            return Err(Error::Input {
+                name: "rewards",
+                problem: format!("reward {r} is not finite"),
+            });
+        }
+        Ok(())
+    }
+
+    /// Embeds a batch into the token sequence `[B, N, d]` (position embeddings
+    /// added, dropped return tokens zeroed).
+    pub fn embed(&self, x: &Inputs<'_>) -> Result<Tensor> {
+        self.check_inputs(x)?;
+        let c = &self.config;
+        let (b, t, d, p) = (x.batch, c.window, c.d_model, c.num_patches());
+        let patches = Tensor::from_vec(
+            extract_patches(c, x.observations),
+            (b * t * p, c.patch_size * c.patch_size * c.image_channels),
+            &Device::Cpu,
+        )?;
+        let patch_emb = self
+            .embed
+            .image_emb
+            .forward(&patches)?
+            .reshape((b * t, p, d))?
+            .broadcast_add(&self.embed.image_pos_enc)?;
+        let ids = |v: Vec<u32>| Tensor::from_vec(v, b * t, &Device::Cpu);
+        let ret_ids = ids(x
+            .returns
+            .iter()
+            .map(|&r| c.return_token(r) as u32)
+            .collect())?;
+        let act_ids = ids(x.actions.iter().map(|&a| a as u32).collect())?;
+        let mut parts = vec![
+            patch_emb,
+            self.embed
+                .ret_embed
+                .index_select(&ret_ids, 0)?
+                .reshape((b * t, 1, d))?,
+            self.embed
+                .act_embed
+                .index_select(&act_ids, 0)?
+                .reshape((b * t, 1, d))?,
+        ];
+        if let Some(rew_embed) = &self.embed.rew_embed {
+            let rew_ids = ids(x
+                .rewards
+                .iter()
+                .map(|&r| Config::reward_token(r) as u32)
+                .collect())?;
+            parts.push(
+                rew_embed
+                    .index_select(&rew_ids, 0)?
+                    .reshape((b * t, 1, d))?,
+            );
+        }
+        let tokens = Tensor::cat(&parts, 1)?
+            .reshape((b, c.num_tokens(), d))?
+            .broadcast_add(&self.embed.positional_embeddings)?;
+        Ok(tokens.broadcast_mul(&self.keep)?)
+    }
+
+    /// Embeds only the token `slots` (ascending) of each window, `[B, len, d]`.
+    ///
+    /// `frames` holds, per window, the frames of timesteps `t_first..` (as
+    /// many as it has) that the patch slots in `slots` need; `tokens` holds the full
+    /// `[B, T]` returns, actions and rewards when a slot needs them.
+    pub(crate) fn embed_slots(
+        &self,
+        batch: usize,
+        frames: &[u8],
+        t_first: usize,
+        tokens: Option<&Inputs<'_>>,
+        slots: &[usize],
+    ) -> Result<Tensor> {
+        let c = &self.config;
+        let (t, d, p, tps) = (c.window, c.d_model, c.num_patches(), c.tokens_per_step());
+        let nt = frames.len() / (batch * c.frame_len());
+        let mut sources = Vec::new();
+        if nt > 0 {
+            let patches = Tensor::from_vec(
+                extract_patches(c, frames),
+                (
+                    batch * nt * p,
+                    c.patch_size * c.patch_size * c.image_channels,
+                ),
+                &Device::Cpu,
+            )?;
+            sources.push(
+                self.embed
+                    .image_emb
+                    .forward(&patches)?
+                    .reshape((batch * nt, p, d))?
+                    .broadcast_add(&self.embed.image_pos_enc)?
+                    .reshape((batch, nt * p, d))?,
+            );
+        }
+        if let Some(x) = tokens {
+            let ids = |v: Vec<u32>| Tensor::from_vec(v, batch * t, &Device::Cpu);
+            let ret_ids = ids(x
+                .returns
+                .iter()
+                .map(|&r| c.return_token(r) as u32)
+                .collect())?;
+            let act_ids = ids(x.actions.iter().map(|&a| a as u32).collect())?;
+            sources.push(
+                self.embed
+                    .ret_embed
+                    .index_select(&ret_ids, 0)?
+                    .reshape((batch, t, d))?,
+            );
+            sources.push(
+                self.embed
+                    .act_embed
+                    .index_select(&act_ids, 0)?
+                    .reshape((batch, t, d))?,
+            );
+            if let Some(rew_embed) = &self.embed.rew_embed {
+                let rew_ids = ids(x
+                    .rewards
+                    .iter()
+                    .map(|&r| Config::reward_token(r) as u32)
+                    .collect())?;
+                sources.push(
+                    rew_embed
+                        .index_select(&rew_ids, 0)?
+                        .reshape((batch, t, d))?,
+                );
+            }
+        }
+        let source = Tensor::cat(&sources, 1)?;
+        let keep = token_keep(c);
+        let rows: Vec<u32> = slots
+            .iter()
+            .map(|&s| {
+                let (ts, j) = (s / tps, s % tps);
+                let row = if j < p {
+                    (ts - t_first) * p + j
+                } else {
+                    nt * p + (j - p) * t + ts
+                };
+                row as u32
+            })
+            .collect();
+        let n = slots.len();
+        let slot_ids =
+            Tensor::from_vec(slots.iter().map(|&s| s as u32).collect(), n, &Device::Cpu)?;
+        let keep_v = Tensor::from_vec(
+            slots
+                .iter()
+                .map(|&s| f32::from(u8::from(keep[s])))
+                .collect(),
+            (n, 1),
+            &Device::Cpu,
+        )?;
+        Ok(source
+            .index_select(&Tensor::from_vec(rows, n, &Device::Cpu)?, 1)?
+            .broadcast_add(
+                &self
+                    .embed
+                    .positional_embeddings
+                    .index_select(&slot_ids, 0)?,
+            )?
+            .broadcast_mul(&keep_v)?)
+    }
+
+    /// The return, action and (optional) reward heads.
+    pub fn heads(&self) -> (&Linear, &Linear, Option<&Linear>) {
+        (&self.ret_linear, &self.act_linear, self.rew_linear.as_ref())
+    }
+
+    /// The final LayerNorm `ln_f`.
+    pub fn final_norm(&self) -> &LayerNorm {
+        &self.ln_f
+    }
+
+    /// The full forward pass: the three heads for every timestep.
+    pub fn forward(&self, x: &Inputs<'_>) -> Result<Outputs> {
+        let c = &self.config;
+        let mut h = self.embed(x)?;
+        for block in &self.blocks {
+            h = block.forward(&h, &self.allowed, &self.masked_fill)?;
+        }
+        let h = self.ln_f.forward(&h)?;
+        let (tps, p) = (c.tokens_per_step(), c.num_patches());
+        let slots = |offset: usize| {
+            Tensor::from_vec(
+                (0..c.window)
+                    .map(|t| (t * tps + offset) as u32)
+                    .collect::<Vec<_>>(),
+                c.window,
+                &Device::Cpu,
+            )
+        };
+        let read = |offset: usize, head: &Linear| -> Result<Tensor> {
+            head.forward(&h.index_select(&slots(offset)?, 1)?)
+        };
+        Ok(Outputs {
+            return_logits: read(p - 1, &self.ret_linear)?,
+            action_logits: read(p, &self.act_linear)?,
+            reward_logits: match &self.rew_linear {
+                Some(head) => Some(read(p + 1, head)?),
+                None => None,
+            },
+        })
+    }
+}
+
+/// Which token slots survive single_return_token (all, without it).
+pub fn token_keep(c: &Config) -> Vec<bool> {
+    let (tps, p) = (c.tokens_per_step(), c.num_patches());
+    (0..c.num_tokens())
+        .map(|i| !(c.single_return_token && i >= tps && i % tps == p))
+        .collect()
+}
+
+/// The attention mask `[N, N]` row-major (query, key): causal, every patch of
+/// a frame sees every patch of the same frame, and dropped return tokens are
+/// never keys (not even for themselves).
+pub fn attention_allowed(c: &Config) -> Vec<bool> {
+    let (n, tps, p) = (c.num_tokens(), c.tokens_per_step(), c.num_patches());
+    let keep = token_keep(c);
+    let is_patch = |i: usize| i % tps < p;
+    let mut allowed = vec![false; n * n];
+    for q in 0..n {
+        for k in 0..n {
+            let same_frame = is_patch(q) && is_patch(k) && q / tps == k / tps;
+            allowed[q * n + k] = keep[k] && (k <= q || same_frame);
+        }
+    }
+    allowed
+}
+
+/// Flattens each frame into row-major patches of `[kh, kw, c]` values scaled by 1/255.
+fn extract_patches(c: &Config, observations: &[u8]) -> Vec<f32> {
+    let (h, w, ch, ps) = (
+        c.image_height,
+        c.image_width,
+        c.image_channels,
+        c.patch_size,
+    );
+    let (rows, cols) = (h / ps, w / ps);
+    let mut out = Vec::with_capacity(observations.len());
+    for frame in observations.chunks_exact(c.frame_len()) {
+        for pr in 0..rows {
+            for pc in 0..cols {
+                for y in pr * ps..(pr + 1) * ps {
+                    let start = (y * w + pc * ps) * ch;
+                    out.extend(
+                        frame[start..start + ps * ch]
+                            .iter()
+                            .map(|&v| v as f32 / 255.0),
+                    );
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Converts a `[.., k]` logits tensor to nested f32 vectors (for tests and tools).
+pub fn to_vec3(t: &Tensor) -> Result<Vec<Vec<Vec<f32>>>> {
+    Ok(t.to_dtype(DType::F32)?.to_vec3()?)
+}

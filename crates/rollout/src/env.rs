@@ -1,0 +1,239 @@
+//! One Atari environment as the MGDT reference evaluated it: dopamine's
+//! preprocessing over the ALE (frame skip 4 with summed rewards, max-pool of
+//! the last two grayscale frames, area resize to 84 x 84, JPEG round trip),
+//! minimal action set, no terminal on life loss, a step cap.
+
+use std::path::PathBuf;
+
+use crate::ale::{Ale, AleOptions};
+use crate::error::{Result, RolloutError};
+use crate::games::Game;
+use crate::preprocess::Preprocessor;
+
+/// Sticky-action probability when [`EnvConfig::sticky_actions`] is on.
+pub const STICKY_ACTION_PROBABILITY: f32 = 0.25;
+
+/// Environment settings; the defaults are the reference evaluation's.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EnvConfig {
+    /// Emulator frames per agent step (rewards summed). Default 4.
+    pub frame_skip: u32,
+    /// Sticky actions (repeat probability 0.25 per frame). Default off.
+    pub sticky_actions: bool,
+    /// Agent steps after which an episode is cut ("capped"). Default 27,000.
+    pub max_steps: u64,
+    /// JPEG round trip at quality 95 on every model frame. Default on.
+    pub jpeg: bool,
+    /// Folder of ROM files; `None` tries `MTRO_ROM_DIR`, then `ale_py`.
+    pub rom_dir: Option<PathBuf>,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig {
+            frame_skip: 4,
+            sticky_actions: false,
+            max_steps: 27_000,
+            jpeg: true,
+            rom_dir: None,
+        }
+    }
+}
+
+impl EnvConfig {
+    /// Checks the settings' ranges.
+    pub fn validate(&self) -> Result<()> {
+        if self.frame_skip == 0 {
+            return Err(RolloutError::InvalidInput(
+                "frame_skip: expected at least 1, found 0".into(),
+            ));
+        }
+        if self.max_steps == 0 {
+            return Err(RolloutError::InvalidInput(
+                "max_steps: expected at least 1 agent step, found 0".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The emulator seed of one episode: a deterministic mix of the run seed and
+/// the episode index, so any episode can be replayed alone.
+///
+/// `h = splitmix64(splitmix64(run_seed) ^ episode_index)`, then
+/// `1 + h % (2^31 - 1)`: ALE takes a positive C `int`, and 0 would mean
+/// "seed from the clock".
+///
+/// ```
+/// let s = rollout::episode_seed(7, 3);
+/// assert_eq!(s, rollout::episode_seed(7, 3));
+/// assert_ne!(s, rollout::episode_seed(7, 4));
+/// assert!(s >= 1 && s <= i32::MAX as u32);
+/// ```
+pub fn episode_seed(run_seed: u64, episode_index: u64) -> u32 {
+    let h = splitmix64(splitmix64(run_seed) ^ episode_index);
+    (1 + h % (i32::MAX as u64)) as u32
+}
+
+/// The splitmix64 finalizer (Steele, Lea, Flood 2014).
+pub fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// What one agent step returned.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepOutcome {
+    /// Raw reward summed over the skipped frames.
+    pub reward: f32,
+    /// The game ended (ALE game over).
+    pub game_over: bool,
+    /// The step cap ended the episode (and the game did not).
+    pub capped: bool,
+    /// The model frame after the step (84 x 84).
+    pub frame: Vec<u8>,
+}
+
+impl StepOutcome {
+    /// The episode is over (game over or cap).
+    pub fn done(&self) -> bool {
+        self.game_over || self.capped
+    }
+}
+
+/// An ALE game with dopamine's preprocessing.
+#[derive(Debug)]
+pub struct AtariEnv {
+    ale: Ale,
+    game: &'static Game,
+    cfg: EnvConfig,
+    pre: Preprocessor,
+    screens: [Vec<u8>; 2],
+    steps: u64,
+    lives: i32,
+    lives_lost: u32,
+}
+
+impl AtariEnv {
+    /// Finds `game`'s ROM (see [`crate::roms`]) and loads it.
+    pub fn new(game: &'static Game, cfg: &EnvConfig) -> Result<AtariEnv> {
+        cfg.validate()?;
+        let rom = crate::roms::find_rom(game, cfg.rom_dir.as_deref())?;
+        let ale = Ale::new(&rom, Self::ale_options(cfg, 1))?;
+        let n = ale.width() * ale.height();
+        Ok(AtariEnv {
+            ale,
+            game,
+            cfg: cfg.clone(),
+            pre: Preprocessor::new(cfg.jpeg)?,
+            screens: [vec![0; n], vec![0; n]],
+            steps: 0,
+            lives: 0,
+            lives_lost: 0,
+        })
+    }
+
+    fn ale_options(cfg: &EnvConfig, seed: u32) -> AleOptions {
+        AleOptions {
+            seed,
+            repeat_action_probability: if cfg.sticky_actions {
+                STICKY_ACTION_PROBABILITY
+            } else {
+                0.0
+            },
+        }
+    }
+
+    /// The game.
+    pub fn game(&self) -> &'static Game {
+        self.game
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &EnvConfig {
+        &self.cfg
+    }
+
+    /// The underlying emulator (for screens, lives, the runtime action set).
+    pub fn ale(&mut self) -> &mut Ale {
+        &mut self.ale
+    }
+
+    /// Agent steps taken in this episode.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// Lives lost so far in this episode (decreases of ALE's life counter).
+    pub fn lives_lost(&self) -> u32 {
+        self.lives_lost
+    }
+
+    /// Emulator frames of this episode.
+    pub fn frames(&mut self) -> u64 {
+        self.ale.episode_frame_number()
+    }
+
+    /// Starts an episode with emulator seed `seed` (see [`episode_seed`]) and
+    /// returns the first model frame: the reset screen pooled with a zero
+    /// frame, i.e. the reset screen itself, as dopamine does.
+    pub fn reset(&mut self, seed: u32) -> Result<Vec<u8>> {
+        self.ale.reload(Self::ale_options(&self.cfg, seed))?;
+        self.steps = 0;
+        self.lives_lost = 0;
+        self.lives = self.ale.lives();
+        self.ale.screen_grayscale(&mut self.screens[0])?;
+        self.screens[1].fill(0);
+        let (w, h) = (self.ale.width(), self.ale.height());
+        self.pre.pooled(&self.screens[0], &self.screens[1], w, h)
+    }
+
+    /// One agent step with full-set action `full_action` (mapped to the
+    /// game's minimal set, NOOP when absent): `frame_skip` emulator frames,
+    /// rewards summed, stopping early at game over; the screens of the last
+    /// two frames are max-pooled. As in dopamine, a step cut short by game
+    /// over keeps the screens of the previous step in the pool buffers.
+    pub fn step(&mut self, full_action: u8) -> Result<StepOutcome> {
+        if full_action as usize >= crate::games::NUM_FULL_ACTIONS {
+            return Err(RolloutError::InvalidAction {
+                action: full_action,
+            });
+        }
+        let action = self.game.to_minimal(full_action);
+        let skip = self.cfg.frame_skip as usize;
+        let mut reward = 0i64;
+        let mut game_over = false;
+        for t in 0..skip {
+            reward += self.ale.act(action)? as i64;
+            let lives = self.ale.lives();
+            if lives < self.lives {
+                self.lives_lost += (self.lives - lives) as u32;
+            }
+            self.lives = lives;
+            if self.ale.game_over() {
+                game_over = true;
+                break;
+            }
+            if t + 2 >= skip {
+                // With no frame skip there is nothing to pool: keep the one screen.
+                let slot = if skip == 1 { 0 } else { t + 2 - skip };
+                self.ale.screen_grayscale(&mut self.screens[slot])?;
+            }
+        }
+        self.steps += 1;
+        let (w, h) = (self.ale.width(), self.ale.height());
+        let frame = if skip == 1 {
+            self.pre.gray(&self.screens[0], w, h)?
+        } else {
+            self.pre.pooled(&self.screens[0], &self.screens[1], w, h)?
+        };
+        Ok(StepOutcome {
+            reward: reward as f32,
+            game_over,
+            capped: !game_over && self.steps >= self.cfg.max_steps,
+            frame,
+        })
+    }
+}

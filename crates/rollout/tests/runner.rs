@@ -1,0 +1,191 @@
+//! The batched episode loop on the real emulator.
+
+mod common;
+
+use rollout::runner::{Agent, EpisodeStart, StepView};
+use rollout::{games, run_episodes, EnvConfig, RandomAgent, RecordConfig, RunConfig, RunError};
+
+fn results_of(cfg: &RunConfig) -> Vec<rollout::EpisodeResult> {
+    let mut seen = Vec::new();
+    let mut res = run_episodes(cfg, &mut RandomAgent::new(11), |r| {
+        seen.push(r.episode_index);
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(
+        seen,
+        res.iter().map(|r| r.episode_index).collect::<Vec<_>>()
+    );
+    res.sort_by_key(|r| r.episode_index);
+    res
+}
+
+#[test]
+fn batched_parallel_run_equals_sequential_run() {
+    let game = games::lookup("Breakout").unwrap();
+    let mut cfg = RunConfig::new(game, 5, common::short(150));
+    cfg.run_seed = 3;
+    let seq = results_of(&cfg);
+    cfg.batch = 3;
+    cfg.threads = 2;
+    let par = results_of(&cfg);
+    assert_eq!(seq.len(), 5);
+    for (a, b) in seq.iter().zip(&par) {
+        assert_eq!(
+            (
+                a.episode_index,
+                a.seed,
+                a.score,
+                a.steps,
+                a.frames,
+                a.lives_lost,
+                a.capped
+            ),
+            (
+                b.episode_index,
+                b.seed,
+                b.score,
+                b.steps,
+                b.frames,
+                b.lives_lost,
+                b.capped
+            )
+        );
+        assert_eq!(a.seed, rollout::episode_seed(3, a.episode_index));
+        assert!(a.steps <= 150 && (a.capped == (a.steps == 150)));
+        assert!(a.frames >= a.steps && a.frames <= 4 * a.steps);
+    }
+}
+
+/// Bounds: the published random-policy scores are 1.7 (Breakout) and -20.7
+/// (Pong), and a human scores 30.5 and 14.6. A uniformly random policy over
+/// the minimal set must land at that order of magnitude: Breakout's mean in
+/// [0, 8] (a few bricks per game; far below human), Pong's in [-21, -17]
+/// (it loses almost every point; -21 is the floor). 4 full episodes each,
+/// capped at 27,000 steps as the reference (they end by game over long before).
+#[test]
+fn random_agent_scores_the_known_random_range() {
+    for (name, lo, hi) in [("Breakout", 0.0, 8.0), ("Pong", -21.0, -17.0)] {
+        let game = games::lookup(name).unwrap();
+        let mut cfg = RunConfig::new(game, 4, EnvConfig::default());
+        cfg.batch = 4;
+        cfg.threads = 2;
+        let res = results_of(&cfg);
+        let mean = res.iter().map(|r| r.score).sum::<f64>() / res.len() as f64;
+        assert!(
+            (lo..=hi).contains(&mean),
+            "{name}: mean random score {mean}"
+        );
+        assert!(res.iter().all(|r| !r.capped));
+        if name == "Breakout" {
+            assert!(res.iter().all(|r| r.lives_lost == 5), "{res:?}");
+        }
+    }
+}
+
+#[test]
+fn recording_writes_gif_and_numbered_pngs() {
+    let dir = common::scratch("record");
+    let game = games::lookup("Pong").unwrap();
+    let mut cfg = RunConfig::new(game, 2, common::short(12));
+    cfg.record = RecordConfig {
+        dir: dir.clone(),
+        gif_episodes: [1].into(),
+        png_episodes: [0].into(),
+    };
+    struct Keep(Vec<Vec<u8>>);
+    impl Agent for Keep {
+        type Error = std::convert::Infallible;
+        fn begin_episode(&mut self, _: usize, _: &EpisodeStart) -> Result<(), Self::Error> {
+            Ok(())
+        }
+        fn act(&mut self, batch: &[StepView<'_>], out: &mut [u8]) -> Result<(), Self::Error> {
+            if batch[0].episode_index == 0 {
+                self.0.push(batch[0].window.current_frame().to_vec());
+            }
+            out.fill(1);
+            Ok(())
+        }
+    }
+    let mut agent = Keep(Vec::new());
+    run_episodes(&cfg, &mut agent, |_| Ok(())).unwrap();
+    let frames = cfg.record.png_dir("Pong", 0);
+    let mut names: Vec<String> = std::fs::read_dir(&frames)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    names.sort();
+    assert_eq!(names.len(), 13, "frame after reset + 12 steps");
+    assert_eq!(
+        (names[0].as_str(), names[12].as_str()),
+        ("000000.png", "000012.png")
+    );
+    // The PNGs are exactly what the agent saw.
+    for (i, seen) in agent.0.iter().enumerate() {
+        let img = image::open(frames.join(format!("{i:06}.png")))
+            .unwrap()
+            .into_luma8();
+        assert_eq!((img.width(), img.height()), (84, 84));
+        assert_eq!(img.as_raw(), seen, "frame {i}");
+    }
+    assert!(!cfg.record.gif_path("Pong", 0).exists());
+    let gif = std::fs::File::open(cfg.record.gif_path("Pong", 1)).unwrap();
+    let dec = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(gif)).unwrap();
+    use image::AnimationDecoder;
+    let gframes = dec.into_frames().collect_frames().unwrap();
+    assert_eq!(gframes.len(), 13);
+    assert_eq!(gframes[0].buffer().dimensions(), (160, 210));
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("model exploded")]
+struct Boom;
+
+struct Failing {
+    fail_at: u64,
+    action: u8,
+}
+impl Agent for Failing {
+    type Error = Boom;
+    fn begin_episode(&mut self, _: usize, _: &EpisodeStart) -> Result<(), Boom> {
+        Ok(())
+    }
+    fn act(&mut self, batch: &[StepView<'_>], out: &mut [u8]) -> Result<(), Boom> {
+        if batch[0].step == self.fail_at {
+            return Err(Boom);
+        }
+        out.fill(self.action);
+        Ok(())
+    }
+}
+
+#[test]
+fn agent_errors_and_bad_actions_propagate() {
+    let game = games::lookup("Pong").unwrap();
+    let cfg = RunConfig::new(game, 1, common::short(50));
+    let e = run_episodes(
+        &cfg,
+        &mut Failing {
+            fail_at: 3,
+            action: 0,
+        },
+        |_| Ok(()),
+    )
+    .unwrap_err();
+    assert!(matches!(e, RunError::Agent(Boom)), "{e}");
+    let e = run_episodes(
+        &cfg,
+        &mut Failing {
+            fail_at: 99,
+            action: 18,
+        },
+        |_| Ok(()),
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("invalid action 18"), "{e}");
+    let e = run_episodes(&cfg, &mut RandomAgent::new(0), |_| Err("disk full".into())).unwrap_err();
+    assert!(
+        matches!(e, RunError::Callback(_)) && e.to_string().contains("disk full"),
+        "{e}"
+    );
+}

@@ -1,0 +1,138 @@
+//! Parity of the Rust engine with the independent NumPy reference
+//! (`tools/reference/mgdt_ref.py`): the committed fixtures hold a tiny model
+//! converted by `tools/convert_checkpoint.py` and the reference's logits for
+//! a batch of windows (see `tests/fixtures/*/README.md` for the cases).
+//!
+//! Tolerance: max abs difference <= 1e-4 on every logit (the spec's bound
+//! for f32 against the reference; the reference computes in f64).
+
+mod common;
+
+use common::{fixture, max_abs_diff, read};
+use mgdt::{Inputs, MultiGameDecisionTransformer, Weights};
+
+const TOLERANCE: f32 = 1e-4;
+
+struct Case {
+    model: MultiGameDecisionTransformer,
+    batch: usize,
+    observations: Vec<u8>,
+    returns: Vec<i32>,
+    actions: Vec<i32>,
+    rewards: Vec<f32>,
+    expected: std::collections::HashMap<String, common::Array>,
+}
+
+fn load(name: &str) -> Case {
+    let dir = fixture(name);
+    let weights = Weights::load(dir.join("model.safetensors")).expect("fixture weights load");
+    let model = MultiGameDecisionTransformer::new(&weights).unwrap();
+    let cases = read(&dir.join("cases.safetensors"));
+    let obs = &cases["observations"];
+    Case {
+        model,
+        batch: obs.shape[0],
+        observations: obs.u8(),
+        returns: cases["returns"].i32(),
+        actions: cases["actions"].i32(),
+        rewards: cases["rewards"].f32(),
+        expected: cases,
+    }
+}
+
+impl Case {
+    fn inputs(&self) -> Inputs<'_> {
+        Inputs {
+            batch: self.batch,
+            observations: &self.observations,
+            returns: &self.returns,
+            actions: &self.actions,
+            rewards: &self.rewards,
+        }
+    }
+}
+
+fn flat(t: &candle_core::Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1().unwrap()
+}
+
+fn check_full_forward(name: &str) {
+    let case = load(name);
+    assert!(case.batch > 1);
+    let out = case.model.forward(&case.inputs()).unwrap();
+    let reward = out
+        .reward_logits
+        .as_ref()
+        .expect("fixture models predict rewards");
+    for (head, got) in [
+        ("return_logits", &out.return_logits),
+        ("action_logits", &out.action_logits),
+        ("reward_logits", reward),
+    ] {
+        let want = &case.expected[head];
+        assert_eq!(got.dims(), want.shape.as_slice(), "{name}: {head} shape");
+        let err = max_abs_diff(&flat(got), &want.f32());
+        assert!(
+            err <= TOLERANCE,
+            "{name}: {head} max abs error {err} > {TOLERANCE}"
+        );
+    }
+}
+
+#[test]
+fn full_forward_matches_reference_tiny() {
+    check_full_forward("tiny");
+}
+
+#[test]
+fn full_forward_matches_reference_other_shapes() {
+    // d_model 96, 3 layers, 3 heads of 32, 12x12 patches, window 3, 60 returns
+    // from -10, all return tokens kept: nothing may be tied to the released sizes.
+    check_full_forward("tiny-alt");
+}
+
+/// The two passes of an agent step read the same numbers as the reference's
+/// full forward: timestep 0's return logits and the last timestep's action logits.
+fn check_policy_passes(name: &str) {
+    let case = load(name);
+    let c = case.model.config().clone();
+    let (b, t) = (case.batch, c.window);
+    let first_frames: Vec<u8> = case
+        .observations
+        .chunks_exact(t * c.frame_len())
+        .flat_map(|w| w[..c.frame_len()].to_vec())
+        .collect();
+    let first = case.model.first_pass(b, &first_frames).unwrap();
+    let want_ret = case.expected["return_logits"].f32();
+    let r = c.num_returns;
+    let want_ret0: Vec<f32> = (0..b)
+        .flat_map(|i| want_ret[i * t * r..i * t * r + r].to_vec())
+        .collect();
+    let err = max_abs_diff(&flat(&first.return_logits), &want_ret0);
+    assert!(
+        err <= TOLERANCE,
+        "{name}: first pass return logits error {err}"
+    );
+
+    let act = case.model.second_pass(&case.inputs(), &first).unwrap();
+    let a = c.num_actions;
+    let want_act = case.expected["action_logits"].f32();
+    let want_last: Vec<f32> = (0..b)
+        .flat_map(|i| want_act[(i * t + t - 1) * a..(i * t + t) * a].to_vec())
+        .collect();
+    let err = max_abs_diff(&flat(&act), &want_last);
+    assert!(
+        err <= TOLERANCE,
+        "{name}: second pass action logits error {err}"
+    );
+}
+
+#[test]
+fn policy_passes_match_reference_tiny() {
+    check_policy_passes("tiny");
+}
+
+#[test]
+fn policy_passes_match_reference_other_shapes() {
+    check_policy_passes("tiny-alt");
+}

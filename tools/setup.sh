@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Installs what building and testing mtro needs on a fresh Debian machine:
+# the emulator's build tools, and the Python packages of tools/ (which also
+# bring the Atari ROMs, shipped inside the ale-py wheel).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+SUDO=""
+if [ "$(id -u)" != 0 ]; then SUDO="sudo"; fi
+
+# --- system packages --------------------------------------------------------
+# cmake + a C++ compiler build the ALE 0.6 that the ale-sys crate vendors.
+$SUDO apt-get update -qq
+$SUDO apt-get install -y -qq --no-install-recommends cmake g++ zlib1g-dev pkg-config >/dev/null
+# nasm: SIMD code of the libjpeg-turbo that turbojpeg-sys builds for the rollout
+# crate's JPEG round trip (optional: without it the C code gives the same pixels).
+$SUDO apt-get install -y -qq --no-install-recommends nasm >/dev/null
+
+# --- Python packages --------------------------------------------------------
+python3 -m pip install -q --disable-pip-version-check -r tools/requirements.txt
+
+echo "setup: done (ROMs: $(python3 -c 'import ale_py, os; print(os.path.join(os.path.dirname(ale_py.__file__), "roms"))'))"

@@ -1,0 +1,78 @@
+"""Checks of the NumPy reference for the `mtro` crate and of its committed fixture.
+
+- the committed fixture is exactly what the reference generates now;
+- the reference's exact notebook law agrees with the notebook's procedure
+  (128 draws, keep the largest) by Monte Carlo;
+- a few identities of the formulas (hand-checkable) hold.
+"""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "tools" / "reference"))
+
+import mtro_ref  # noqa: E402
+
+FIXTURE = ROOT / "crates" / "mtro" / "tests" / "fixtures" / "mtro_ref.json"
+
+
+def test_fixture_is_current():
+    committed = json.loads(FIXTURE.read_text())
+    fresh = json.loads(json.dumps(mtro_ref.generate(), separators=(",", ":")))
+    assert committed == fresh, "regenerate: python3 tools/reference/mtro_ref.py --out " + str(
+        FIXTURE.relative_to(ROOT))
+
+
+def test_notebook_law_matches_monte_carlo():
+    rng = np.random.default_rng(3)
+    logits = mtro_ref.f32(rng.normal(0.0, 2.0, 12))
+    for n in (5, 128):
+        s = mtro_ref.RefStrategy("notebook", 12, dict(mtro_ref.DEFAULT, notebook_samples=n), None)
+        exact = s.target(logits)["p_target"]
+        p = np.exp(mtro_ref.model_logp(logits, 0.75))
+        trials = 40000
+        draws = rng.choice(12, size=(trials, n), p=p / p.sum()).max(axis=1)
+        freq = np.bincount(draws, minlength=12) / trials
+        # binomial standard error <= 0.0025; 5 sigma
+        assert np.max(np.abs(freq - exact)) < 0.0125, (n, freq, exact)
+
+
+def test_percentile_is_mean_of_9th_and_10th_for_18_logits():
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        x = mtro_ref.f32(rng.normal(0.0, 3.0, 18))
+        v = np.sort(x)
+        perc, p = mtro_ref.action_distribution(x, 1.0, 50.0)
+        assert abs(perc - (float(v[8]) + float(v[9])) / 2) <= 1e-6 * max(1.0, abs(perc))
+        assert (p > 0).sum() == 9 and abs(p.sum() - 1.0) < 1e-12
+
+
+def test_identities():
+    rng = np.random.default_rng(9)
+    stats = mtro_ref.STATS12["basic"]
+    params = dict(mtro_ref.DEFAULT, return_min=-2, l=2)
+    seq = [mtro_ref.f32(rng.normal(0.0, 2.0, 12)) for _ in range(4)]
+    m = mtro_ref.RefStrategy("mtro", 12, params, stats)
+    nb = mtro_ref.RefStrategy("mtro-no-barp", 12, params, stats)
+    nv = mtro_ref.RefStrategy("naive", 12, params, stats)
+    outs = [(m.target(x), nb.target(x), nv.target(x)) for x in seq]
+    # steps 1..l: alpha = 1, so mtro = naive = mtro-no-barp
+    for a, b, c in outs[:2]:
+        assert a["alpha"] == 1.0 and a["kl"] is None
+        np.testing.assert_allclose(a["p_target"], b["p_target"], atol=1e-15)
+        np.testing.assert_allclose(c["p_target"], b["p_target"], atol=1e-15)
+    # step l+1: alpha = 1 + KL(mean P_model over steps 1..l || floored Q)
+    pbar = (outs[0][0]["p_model"] + outs[1][0]["p_model"]) / 2
+    n = np.array(stats["n"], float)
+    q = np.where(n == 0, 1e-6, n / n.sum())
+    q = q / q.sum()
+    kl = float(np.sum(pbar * np.log(pbar / q)))
+    assert abs(outs[2][0]["alpha"] - (1 + kl)) < 1e-12
+    assert outs[3][0]["alpha"] == outs[2][0]["alpha"]
+    # mtro's support is DERD's support
+    derd = np.array(stats["n_expert"]) > 0
+    assert np.all((outs[3][0]["p_target"] > 0) == derd)

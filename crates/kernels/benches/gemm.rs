@@ -7,7 +7,8 @@
 //! real model. Only one representation is alive at a time.
 //!
 //! `cargo bench -p mgdt-kernels --bench gemm [-- --m 36,116,154,1232]
-//!  [--reps N] [--only candle,f32-avx512,bf16-amx,...]`
+//!  [--reps N] [--threads T] [--only candle,f32-avx512,bf16-amx,...]`
+//! (`--threads` sets this crate's pool; candle uses its own rayon pool.)
 //! Default: every M above, candle plus the default f32 and bf16 kernels.
 
 use std::time::Instant;
@@ -54,29 +55,48 @@ fn flops_per_step(m: usize) -> f64 {
 struct Stats {
     best: f64,
     median: f64,
+    /// Median process CPU time (all threads, ms) per step: on a VM shared
+    /// with other builds, wall time / CPU time shows how much of the cores
+    /// the run actually got.
+    cpu: f64,
+}
+
+/// User + system CPU time of the whole process, ms.
+fn process_cpu_ms() -> f64 {
+    // SAFETY: getrusage fills the plain struct we pass.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
+    let tv = |t: libc::timeval| t.tv_sec as f64 * 1e3 + t.tv_usec as f64 * 1e-3;
+    tv(u.ru_utime) + tv(u.ru_stime)
 }
 
 fn time_steps(reps: usize, mut step: impl FnMut()) -> Stats {
     step(); // warm-up: first-touch of scratch, thread wake-up, page faults
+    let mut cpu = Vec::with_capacity(reps);
     let mut t: Vec<f64> = (0..reps)
         .map(|_| {
+            let c0 = process_cpu_ms();
             let t0 = Instant::now();
             step();
-            t0.elapsed().as_secs_f64() * 1e3
+            let wall = t0.elapsed().as_secs_f64() * 1e3;
+            cpu.push(process_cpu_ms() - c0);
+            wall
         })
         .collect();
     t.sort_by(|a, b| a.total_cmp(b));
+    cpu.sort_by(|a, b| a.total_cmp(b));
     Stats {
         best: t[0],
         median: t[t.len() / 2],
+        cpu: cpu[cpu.len() / 2],
     }
 }
 
 fn report(name: &str, m: usize, s: &Stats) {
     let gflops = flops_per_step(m) / (s.best * 1e-3) / 1e9;
     println!(
-        "{name:<14} M={m:<5} best {:>9.2} ms/step  median {:>9.2} ms/step  {:>7.1} GFLOP/s (best)",
-        s.best, s.median, gflops
+        "{name:<14} M={m:<5} best {:>9.2} ms/step  median {:>9.2} ms/step  {:>7.1} GFLOP/s (best)  cpu {:>9.2} ms/step (median)",
+        s.best, s.median, gflops, s.cpu
     );
 }
 
@@ -176,7 +196,11 @@ fn main() {
         .split(',')
         .map(|s| s.trim().to_string())
         .collect();
-    let pool = Pool::with_default_threads().expect("start kernel pool");
+    let pool = match arg("--threads") {
+        Some(t) => Pool::new(t.parse().expect("--threads takes a number")),
+        None => Pool::with_default_threads(),
+    }
+    .expect("start kernel pool");
     println!(
         "200M MGDT step = 40 matmuls ({} layers x {:?}); threads {}; {f}",
         LAYERS,

@@ -1,0 +1,203 @@
+//! The entry point: load the weights once, hand out agents.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use mgdt::{Config, Inputs, MultiGameDecisionTransformer, Weights};
+use rollout::games::{self, Game};
+use rollout::preprocess::Preprocessor;
+use rollout::window::Window;
+
+use crate::agent::{Action, Agent, AgentSpec, Decision, Observation, PolicyState};
+use crate::error::{Error, Result};
+
+/// The loaded model, shared by any number of agents (`Clone` is cheap: an
+/// `Arc`; `Send + Sync`).
+#[derive(Clone)]
+pub struct Engine {
+    model: Arc<MultiGameDecisionTransformer>,
+}
+
+impl std::fmt::Debug for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Engine").field("config", self.config()).finish()
+    }
+}
+
+impl Engine {
+    /// Loads converted weights (`tools/convert_checkpoint.py` output).
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        Self::from_weights(&Weights::load(path)?)
+    }
+
+    /// Builds the engine from weights already in memory.
+    pub fn from_weights(weights: &Weights) -> Result<Self> {
+        let c = weights.config();
+        if (c.image_height, c.image_width, c.image_channels)
+            != (rollout::preprocess::MODEL_FRAME_SIZE, rollout::preprocess::MODEL_FRAME_SIZE, 1)
+        {
+            return Err(Error::Usage(format!(
+                "the agent feeds 84 x 84 grayscale frames, but the model expects {} x {} x {}",
+                c.image_height, c.image_width, c.image_channels
+            )));
+        }
+        Ok(Self {
+            model: Arc::new(MultiGameDecisionTransformer::new(weights)?),
+        })
+    }
+
+    /// A randomly initialised model of `config` (smoke runs, benchmarks; its
+    /// scores mean nothing).
+    pub fn random(config: &Config, seed: u64) -> Result<Self> {
+        Self::from_weights(&Weights::random(config, seed)?)
+    }
+
+    /// The model's config.
+    pub fn config(&self) -> &Config {
+        self.model.config()
+    }
+
+    /// The low-level model (tensors in, tensors out).
+    pub fn model(&self) -> &MultiGameDecisionTransformer {
+        &self.model
+    }
+
+    /// The return grid of the model (`return_min`, `num_returns`).
+    pub fn return_grid(&self) -> mtro::ReturnGrid {
+        mtro::ReturnGrid {
+            return_min: self.config().return_min,
+            num_returns: self.config().num_returns,
+        }
+    }
+
+    /// A game by its MGDT name (error with close matches otherwise).
+    pub fn game(&self, name: &str) -> Result<&'static Game> {
+        Ok(games::lookup(name)?)
+    }
+
+    /// A fresh policy state for `spec` (what [`Agent`] and the rollout agent hold).
+    pub fn policy_state(&self, spec: &AgentSpec) -> Result<PolicyState> {
+        let game = self.game(&spec.game)?;
+        let strategy = spec.strategy.build(game, self.return_grid())?;
+        Ok(PolicyState::new(game, strategy, spec.seed, spec.sampling))
+    }
+
+    /// A new agent.
+    pub fn agent(&self, spec: AgentSpec) -> Result<Agent> {
+        Ok(Agent {
+            state: self.policy_state(&spec)?,
+            window: Window::new(self.config().window)?,
+            preprocessor: Preprocessor::new(spec.jpeg)?,
+            engine: self.clone(),
+            last: None,
+            started: false,
+        })
+    }
+
+    /// Steps many agents with one model call per pass: `observations[i]` goes
+    /// to `agents[i]`.
+    pub fn step_batch(&self, agents: &mut [&mut Agent], observations: &[Observation<'_>]) -> Result<Vec<Action>> {
+        if agents.len() != observations.len() {
+            return Err(Error::Usage(format!(
+                "step_batch got {} agents but {} observations",
+                agents.len(),
+                observations.len()
+            )));
+        }
+        for (a, o) in agents.iter_mut().zip(observations) {
+            a.prepare(*o)?;
+        }
+        let (windows, mut states): (Vec<&Window>, Vec<&mut PolicyState>) =
+            agents.iter_mut().map(|a| (&a.window, &mut a.state)).unzip();
+        let decisions = self.decide(&windows, &mut states)?;
+        let mut actions = Vec::with_capacity(decisions.len());
+        for (a, d) in agents.iter_mut().zip(decisions) {
+            actions.push(d.action);
+            a.last = Some(d);
+        }
+        Ok(actions)
+    }
+
+    /// The reference's action pick for a batch of windows, one model call
+    /// per pass: the return logits of timestep 0 (all returns zero), a target
+    /// return from each state's strategy, then the last timestep's action
+    /// logits with that return in timestep 0, and the top-percentile action
+    /// draw. `states[i]` belongs to `windows[i]`.
+    pub fn decide(&self, windows: &[&Window], states: &mut [&mut PolicyState]) -> Result<Vec<Decision>> {
+        let c = self.config();
+        let (b, t, fl) = (windows.len(), c.window, c.frame_len());
+        if b == 0 || states.len() != b {
+            return Err(Error::Usage(format!(
+                "decide needs one state per window and at least one window, got {b} windows and {} states",
+                states.len()
+            )));
+        }
+        let mut observations = Vec::with_capacity(b * t * fl);
+        let mut actions = Vec::with_capacity(b * t);
+        let mut rewards = Vec::with_capacity(b * t);
+        for w in windows {
+            if w.len() != t {
+                return Err(Error::Usage(format!(
+                    "window of {} timesteps, the model's window is {t}",
+                    w.len()
+                )));
+            }
+            observations.extend_from_slice(w.frames());
+            actions.extend(w.actions().iter().map(|&a| i32::from(a)));
+            rewards.extend_from_slice(w.rewards());
+        }
+        let first_frames: Vec<u8> = observations
+            .chunks_exact(t * fl)
+            .flat_map(|w| w[..fl].iter().copied())
+            .collect();
+        let first = self.model.first_pass(b, &first_frames)?;
+        let return_logits: Vec<Vec<f32>> = first
+            .return_logits
+            .to_vec2()
+            .map_err(mgdt::Error::from)?;
+
+        let mut returns = vec![0i32; b * t];
+        let mut targets = Vec::with_capacity(b);
+        for (i, state) in states.iter_mut().enumerate() {
+            state.step += 1;
+            let target = state.strategy.target_distribution(&return_logits[i])?;
+            let r = target.sample_return(&mut state.rng)?;
+            // Only timestep 0's return is read by the released model
+            // (single_return_token); a model that reads them all gets the
+            // same target at every timestep.
+            let n = if c.single_return_token { 1 } else { t };
+            returns[i * t..i * t + n].fill(r);
+            targets.push((target, r));
+        }
+        let inputs = Inputs {
+            batch: b,
+            observations: &observations,
+            returns: &returns,
+            actions: &actions,
+            rewards: &rewards,
+        };
+        let action_logits: Vec<Vec<f32>> = self
+            .model
+            .second_pass(&inputs, &first)?
+            .to_vec2()
+            .map_err(mgdt::Error::from)?;
+
+        let mut out = Vec::with_capacity(b);
+        for (i, ((target, target_return), logits)) in targets.into_iter().zip(action_logits).enumerate() {
+            let state = &mut states[i];
+            let s = state.sampling;
+            let p_action = mtro::action::action_distribution(&logits, s.action_inv_temp, s.top_percentile)?;
+            let full = mtro::action::sample_action(&p_action, &mut state.rng)? as u8;
+            out.push(Decision {
+                step: state.step,
+                return_logits: return_logits[i].clone(),
+                target,
+                target_return,
+                action_logits: logits,
+                p_action,
+                action: Action::for_game(state.game, full),
+            });
+        }
+        Ok(out)
+    }
+}

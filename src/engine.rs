@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use mgdt::{Config, Inputs, MultiGameDecisionTransformer, Weights};
+use mgdt::{Config, Inputs, MatmulBackend, MultiGameDecisionTransformer, Weights};
 use rollout::games::{self, Game};
 use rollout::preprocess::Preprocessor;
 use rollout::window::Window;
@@ -25,13 +25,25 @@ impl std::fmt::Debug for Engine {
 }
 
 impl Engine {
-    /// Loads converted weights (`tools/convert_checkpoint.py` output).
+    /// Loads converted weights (`tools/convert_checkpoint.py` output) in
+    /// exact mode (f32 on the packed kernels).
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         Self::from_weights(&Weights::load(path)?)
     }
 
-    /// Builds the engine from weights already in memory.
+    /// Loads converted weights with the matmuls on `backend` (e.g. the bf16
+    /// fast mode: `MatmulBackend::Packed { precision: Precision::Bf16, threads: 0 }`).
+    pub fn load_with(path: impl AsRef<Path>, backend: MatmulBackend) -> Result<Self> {
+        Self::with_backend(&Weights::load(path)?, backend)
+    }
+
+    /// Builds the engine from weights already in memory, in exact mode.
     pub fn from_weights(weights: &Weights) -> Result<Self> {
+        Self::with_backend(weights, MatmulBackend::exact())
+    }
+
+    /// Builds the engine from weights already in memory, on `backend`.
+    pub fn with_backend(weights: &Weights, backend: MatmulBackend) -> Result<Self> {
         let c = weights.config();
         if (c.image_height, c.image_width, c.image_channels)
             != (rollout::preprocess::MODEL_FRAME_SIZE, rollout::preprocess::MODEL_FRAME_SIZE, 1)
@@ -42,7 +54,7 @@ impl Engine {
             )));
         }
         Ok(Self {
-            model: Arc::new(MultiGameDecisionTransformer::new(weights)?),
+            model: Arc::new(MultiGameDecisionTransformer::with_backend(weights, backend)?),
         })
     }
 

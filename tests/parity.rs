@@ -9,7 +9,7 @@
 mod common;
 
 use common::{fixture, max_abs_diff, read};
-use mgdt::{Inputs, MultiGameDecisionTransformer, Weights};
+use mgdt::{Inputs, MatmulBackend, MultiGameDecisionTransformer, Precision, Weights};
 
 const TOLERANCE: f32 = 1e-4;
 
@@ -23,10 +23,16 @@ struct Case {
     expected: std::collections::HashMap<String, common::Array>,
 }
 
-fn load(name: &str) -> Case {
+/// Both exact backends: candle's matmul and the packed f32 kernels.
+const EXACT: [MatmulBackend; 2] = [
+    MatmulBackend::Candle,
+    MatmulBackend::Packed { precision: Precision::F32, threads: 0 },
+];
+
+fn load(name: &str, backend: MatmulBackend) -> Case {
     let dir = fixture(name);
     let weights = Weights::load(dir.join("model.safetensors")).expect("fixture weights load");
-    let model = MultiGameDecisionTransformer::new(&weights).unwrap();
+    let model = MultiGameDecisionTransformer::with_backend(&weights, backend).unwrap();
     let cases = read(&dir.join("cases.safetensors"));
     let obs = &cases["observations"];
     Case {
@@ -57,7 +63,13 @@ fn flat(t: &candle_core::Tensor) -> Vec<f32> {
 }
 
 fn check_full_forward(name: &str) {
-    let case = load(name);
+    for backend in EXACT {
+        check_full_forward_on(name, backend);
+    }
+}
+
+fn check_full_forward_on(name: &str, backend: MatmulBackend) {
+    let case = load(name, backend);
     assert!(case.batch > 1);
     let out = case.model.forward(&case.inputs()).unwrap();
     let reward = out
@@ -94,7 +106,13 @@ fn full_forward_matches_reference_other_shapes() {
 /// The two passes of an agent step read the same numbers as the reference's
 /// full forward: timestep 0's return logits and the last timestep's action logits.
 fn check_policy_passes(name: &str) {
-    let case = load(name);
+    for backend in EXACT {
+        check_policy_passes_on(name, backend);
+    }
+}
+
+fn check_policy_passes_on(name: &str, backend: MatmulBackend) {
+    let case = load(name, backend);
     let c = case.model.config().clone();
     let (b, t) = (case.batch, c.window);
     let first_frames: Vec<u8> = case

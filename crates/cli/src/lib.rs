@@ -2,6 +2,7 @@
 //! `mgdt-forward`, `mgdt-bench`): error reporting, atomic files, tensor files.
 
 pub mod plot;
+pub mod run;
 pub mod tensors;
 
 use std::io::Write;

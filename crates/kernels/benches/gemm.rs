@@ -7,7 +7,7 @@
 //! real model. Only one representation is alive at a time.
 //!
 //! `cargo bench -p mgdt-kernels --bench gemm [-- --m 36,116,154,1232]
-//!  [--reps N] [--threads T] [--only candle,f32-avx512,bf16-amx,...]`
+//!  [--reps N] [--threads T] [--distinct L] [--only candle,f32-avx512,bf16-amx,...]`
 //! (`--threads` sets this crate's pool; candle uses its own rayon pool.)
 //! Default: every M above, candle plus the default f32 and bf16 kernels.
 
@@ -17,6 +17,14 @@ use candle_core::{Device, Tensor};
 use mgdt_kernels::{cpu_features, Kernel, PackedLinear, Pool};
 
 const LAYERS: usize = 10;
+
+/// Distinct weight sets (`--distinct`, default all 10): fewer makes the
+/// weights cache-resident, which separates kernel speed from DRAM speed.
+static DISTINCT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(LAYERS);
+
+fn distinct() -> usize {
+    DISTINCT.load(std::sync::atomic::Ordering::Relaxed)
+}
 const SHAPES: [(usize, usize); 4] = [(1280, 3840), (1280, 1280), (1280, 5120), (5120, 1280)];
 
 /// A fast deterministic generator for weights (quality is irrelevant here).
@@ -38,7 +46,7 @@ impl XorShift {
 /// for every representation.
 fn for_each_matrix(mut f: impl FnMut(usize, usize, Vec<f32>, Vec<f32>)) {
     let mut rng = XorShift(0x9e37_79b9_7f4a_7c15);
-    for layer in 0..LAYERS {
+    for layer in 0..distinct() {
         for (s, &(k, n)) in SHAPES.iter().enumerate() {
             let w = rng.vec(k * n);
             let b = rng.vec(n);
@@ -119,7 +127,8 @@ fn bench_candle(ms: &[usize], reps: &dyn Fn(usize) -> usize) {
         let x1280 = Tensor::from_slice(&xs[0], (m, 1280), &dev).expect("x");
         let x5120 = Tensor::from_slice(&xs[1], (m, 5120), &dev).expect("x");
         let s = time_steps(reps(m), || {
-            for (i, (w, b)) in mats.iter().enumerate() {
+            for i in 0..LAYERS * 4 {
+                let (w, b) = &mats[i % mats.len()];
                 let x = if SHAPES[i % 4].0 == 1280 {
                     &x1280
                 } else {
@@ -159,7 +168,8 @@ fn bench_kernel(kernel: Kernel, ms: &[usize], reps: &dyn Fn(usize) -> usize, poo
         let xs = inputs(m);
         let mut out = vec![0.0f32; m * 5120];
         let s = time_steps(reps(m), || {
-            for l in &layers {
+            for i in 0..LAYERS * 4 {
+                let l = &layers[i % layers.len()];
                 let x = if l.k() == 1280 { &xs[0] } else { &xs[1] };
                 let o = &mut out[..m * l.n()];
                 l.forward(x, m, o, pool);
@@ -189,7 +199,12 @@ fn main() {
         .collect();
     let fixed_reps: Option<usize> =
         arg("--reps").map(|s| s.parse().expect("--reps takes a number"));
-    let reps = move |m: usize| fixed_reps.unwrap_or(if m > 400 { 3 } else { 7 });
+    let reps = move |m: usize| fixed_reps.unwrap_or(if m > 400 { 2 } else { 5 });
+    if let Some(d) = arg("--distinct") {
+        let d: usize = d.parse().expect("--distinct takes a number");
+        assert!((1..=LAYERS).contains(&d), "--distinct takes 1..={LAYERS}");
+        DISTINCT.store(d, std::sync::atomic::Ordering::Relaxed);
+    }
     let f = cpu_features();
     let only: Vec<String> = arg("--only")
         .unwrap_or_else(|| format!("candle,{},{}", f.f32_kernel, f.bf16_kernel))
@@ -202,9 +217,10 @@ fn main() {
     }
     .expect("start kernel pool");
     println!(
-        "200M MGDT step = 40 matmuls ({} layers x {:?}); threads {}; {f}",
+        "200M MGDT step = 40 matmuls ({} layers x {:?}, {} distinct); threads {}; {f}",
         LAYERS,
         SHAPES,
+        distinct(),
         pool.threads()
     );
     for name in &only {

@@ -17,9 +17,9 @@
 //!   live in a per-part accumulator buffer between chunks;
 //! - all buffers 4 KiB aligned.
 //!
-//! Tile configuration is per thread: each part loads it at the start of its
-//! share of a job and releases the tiles at the end, so a pool thread never
-//! holds AMX state between jobs.
+//! Tile configuration is per thread: each thread loads it before its first
+//! work unit of a job and releases the tiles at the end, so a pool thread
+//! never holds AMX state between jobs.
 
 use crate::bf16::f32_to_bf16_bits;
 use crate::scratch::AVec;
@@ -57,13 +57,26 @@ pub(crate) use x86::forward;
 mod x86 {
     use super::{KB, NP};
     use crate::bf16::f32_to_bf16_bits;
+    use crate::pool::wait_until;
     use crate::scratch::AVec;
-    use crate::util::{div_ceil, partition, split, SendPtr};
+    use crate::util::{div_ceil, SendPtr};
     use crate::Pool;
     use std::arch::asm;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    /// Pairs of row tiles per work unit (512 rows).
+    const ROW_PAIRS: usize = 16;
+    /// Column panels per work unit (64 columns).
+    const GROUP: usize = 2;
 
     /// k-blocks per chunk (256 values of k).
     const KCH: usize = 8;
+    /// How far ahead (bytes) in the weight stream the kernel prefetches
+    /// (`prefetcht0`, every line, 8 k-blocks ahead). On the loaded 2-vCPU
+    /// VM it was faster than no prefetch in 3 of 3 paired runs at M = 36,
+    /// where the step is bound by streaming weights; a prefetch past the
+    /// end of the buffer is harmless (prefetches never fault).
+    const PREFETCH: usize = 8 * 2048;
     /// f32 accumulator row stride in bytes (32 columns).
     const CSTRIDE: usize = NP * 4;
 
@@ -113,48 +126,95 @@ mod x86 {
         let mtiles = div_ceil(m, 16);
         let pairs = div_ceil(mtiles, 2);
         let panels = div_ceil(n, NP);
-        let parts = pool.threads();
         let mut scratch = pool.lock_scratch();
         let tile_elems = 16 * 32;
         let apack = SendPtr::new(scratch.a.ensure(mtiles * kblocks * tile_elems * 2) as *mut u16);
-        // One accumulator buffer per part, each big enough for all rows.
-        let cpart = pairs * 32 * NP;
-        let cbuf = SendPtr::new(scratch.c.ensure(parts * cpart * 4) as *mut f32);
+        // Work units: up to ROW_PAIRS pairs of row tiles x GROUP panels.
+        let row_chunks = div_ceil(pairs, ROW_PAIRS);
+        let col_groups = div_ceil(panels, GROUP);
+        let units = row_chunks * col_groups;
+        // One accumulator buffer per joining thread (at most `threads`).
+        let cslot = ROW_PAIRS.min(pairs) * 32 * NP;
+        let cbuf = SendPtr::new(scratch.c.ensure(pool.threads() * cslot * 4) as *mut f32);
         let xs = SendPtr::from_const(x.as_ptr());
         let outp = SendPtr::new(out.as_mut_ptr());
         let bp = SendPtr::from_const(packed.as_ptr());
         let biasp = SendPtr::from_const(bias.as_ptr());
-        let barrier = pool.barrier();
-        pool.run(|part, parts| {
-            for mt in split(mtiles, parts, part) {
-                // SAFETY: row tile `mt` of the scratch is written by this
-                // part only; x holds m*k floats.
+        let next_pack = AtomicUsize::new(0);
+        let packed_tiles = AtomicUsize::new(0);
+        let next_unit = AtomicUsize::new(0);
+        let slots = AtomicUsize::new(0);
+        pool.run_job(&|| {
+            loop {
+                let mt = next_pack.fetch_add(1, Ordering::Relaxed);
+                if mt >= mtiles {
+                    break;
+                }
+                // SAFETY: row tile `mt` of the scratch is written by the one
+                // thread that took it; x holds m*k floats.
                 unsafe { pack_rows(xs.get(), m, k, mt, kblocks, apack.get()) };
+                packed_tiles.fetch_add(1, Ordering::Release);
             }
-            barrier.wait();
-            let (prs, pans) = partition(pairs, panels, parts, part);
-            if prs.is_empty() || pans.is_empty() {
-                return;
+            wait_until(|| packed_tiles.load(Ordering::Acquire) == mtiles);
+            let slot = slots.fetch_add(1, Ordering::Relaxed);
+            // SAFETY: each joining thread gets its own slot (a thread joins a
+            // job at most once, so slot < threads).
+            let c = unsafe { cbuf.get().add(slot * cslot) };
+            let mut configured = false;
+            loop {
+                let u = next_unit.fetch_add(1, Ordering::Relaxed);
+                if u >= units {
+                    break;
+                }
+                let (rc, cg) = (u / col_groups, u % col_groups);
+                let prs = rc * ROW_PAIRS..((rc + 1) * ROW_PAIRS).min(pairs);
+                let pans = cg * GROUP..((cg + 1) * GROUP).min(panels);
+                // SAFETY: AMX is available and permitted (checked when the
+                // kernel was chosen); tiles are configured for this thread
+                // before the first tile instruction; each unit writes
+                // disjoint output tiles.
+                unsafe {
+                    if !configured {
+                        configure_tiles();
+                        configured = true;
+                    }
+                    compute(
+                        apack.get(),
+                        bp.get(),
+                        biasp.get(),
+                        outp.get(),
+                        c,
+                        m,
+                        n,
+                        kblocks,
+                        mtiles,
+                        prs,
+                        pans,
+                    );
+                }
             }
-            // SAFETY: AMX is available and permitted (checked when the
-            // kernel was chosen); every part writes its own accumulator
-            // buffer and disjoint output tiles.
-            unsafe {
-                compute(
-                    apack.get(),
-                    bp.get(),
-                    biasp.get(),
-                    outp.get(),
-                    cbuf.get().add(part * cpart),
-                    m,
-                    n,
-                    kblocks,
-                    mtiles,
-                    prs,
-                    pans,
-                );
+            if configured {
+                // SAFETY: tiles were configured on this thread.
+                unsafe { release_tiles() };
             }
         });
+    }
+
+    /// Loads the tile configuration (all 8 tiles 16 x 64 B) on this thread.
+    ///
+    /// # Safety
+    /// AMX present and permitted.
+    unsafe fn configure_tiles() {
+        asm!("ldtilecfg [{}]", in(reg) &CONFIG as *const TileConfig, options(nostack, readonly));
+    }
+
+    /// Returns this thread's tile state to the init state, so an idle pool
+    /// thread carries no AMX state through context switches.
+    ///
+    /// # Safety
+    /// AMX present and permitted.
+    unsafe fn release_tiles() {
+        asm!("tilerelease", options(nostack, nomem));
     }
 
     /// Rounds and packs the 16 rows of row tile `mt` into `[kb][16][32]`.
@@ -207,7 +267,6 @@ mod x86 {
         pairs: std::ops::Range<usize>,
         panels: std::ops::Range<usize>,
     ) {
-        asm!("ldtilecfg [{}]", in(reg) &CONFIG as *const TileConfig, options(nostack, readonly));
         let t0 = pairs.start * 2;
         let t1 = (pairs.end * 2).min(mtiles);
         for jp in panels {
@@ -243,7 +302,6 @@ mod x86 {
                 }
             }
         }
-        asm!("tilerelease", options(nostack, nomem));
     }
 
     /// C (32 x 32 f32 at `c`, row stride 128 B) (+)= A0/A1 tiles x B tiles
@@ -276,6 +334,38 @@ mod x86 {
             "tileloadd tmm5, [{a1} + {s}*1]",
             "tileloadd tmm7, [{b} + {s}*1 + 1024]",
             "tdpbf16ps tmm0, tmm4, tmm6",
+            "prefetcht0 [{b} + {pf} + 0]",
+            "prefetcht0 [{b} + {pf} + 64]",
+            "prefetcht0 [{b} + {pf} + 128]",
+            "prefetcht0 [{b} + {pf} + 192]",
+            "prefetcht0 [{b} + {pf} + 256]",
+            "prefetcht0 [{b} + {pf} + 320]",
+            "prefetcht0 [{b} + {pf} + 384]",
+            "prefetcht0 [{b} + {pf} + 448]",
+            "prefetcht0 [{b} + {pf} + 512]",
+            "prefetcht0 [{b} + {pf} + 576]",
+            "prefetcht0 [{b} + {pf} + 640]",
+            "prefetcht0 [{b} + {pf} + 704]",
+            "prefetcht0 [{b} + {pf} + 768]",
+            "prefetcht0 [{b} + {pf} + 832]",
+            "prefetcht0 [{b} + {pf} + 896]",
+            "prefetcht0 [{b} + {pf} + 960]",
+            "prefetcht0 [{b} + {pf} + 1024]",
+            "prefetcht0 [{b} + {pf} + 1088]",
+            "prefetcht0 [{b} + {pf} + 1152]",
+            "prefetcht0 [{b} + {pf} + 1216]",
+            "prefetcht0 [{b} + {pf} + 1280]",
+            "prefetcht0 [{b} + {pf} + 1344]",
+            "prefetcht0 [{b} + {pf} + 1408]",
+            "prefetcht0 [{b} + {pf} + 1472]",
+            "prefetcht0 [{b} + {pf} + 1536]",
+            "prefetcht0 [{b} + {pf} + 1600]",
+            "prefetcht0 [{b} + {pf} + 1664]",
+            "prefetcht0 [{b} + {pf} + 1728]",
+            "prefetcht0 [{b} + {pf} + 1792]",
+            "prefetcht0 [{b} + {pf} + 1856]",
+            "prefetcht0 [{b} + {pf} + 1920]",
+            "prefetcht0 [{b} + {pf} + 1984]",
             "tdpbf16ps tmm1, tmm4, tmm7",
             "tdpbf16ps tmm2, tmm5, tmm6",
             "tdpbf16ps tmm3, tmm5, tmm7",
@@ -292,6 +382,7 @@ mod x86 {
             c = in(reg) c,
             cs = in(reg) CSTRIDE,
             s = in(reg) 64usize,
+            pf = in(reg) PREFETCH,
             a0 = inout(reg) a0 => _,
             a1 = inout(reg) a1 => _,
             b = inout(reg) b => _,
@@ -317,6 +408,38 @@ mod x86 {
             "tileloadd tmm6, [{b} + {s}*1]",
             "tileloadd tmm7, [{b} + {s}*1 + 1024]",
             "tdpbf16ps tmm0, tmm4, tmm6",
+            "prefetcht0 [{b} + {pf} + 0]",
+            "prefetcht0 [{b} + {pf} + 64]",
+            "prefetcht0 [{b} + {pf} + 128]",
+            "prefetcht0 [{b} + {pf} + 192]",
+            "prefetcht0 [{b} + {pf} + 256]",
+            "prefetcht0 [{b} + {pf} + 320]",
+            "prefetcht0 [{b} + {pf} + 384]",
+            "prefetcht0 [{b} + {pf} + 448]",
+            "prefetcht0 [{b} + {pf} + 512]",
+            "prefetcht0 [{b} + {pf} + 576]",
+            "prefetcht0 [{b} + {pf} + 640]",
+            "prefetcht0 [{b} + {pf} + 704]",
+            "prefetcht0 [{b} + {pf} + 768]",
+            "prefetcht0 [{b} + {pf} + 832]",
+            "prefetcht0 [{b} + {pf} + 896]",
+            "prefetcht0 [{b} + {pf} + 960]",
+            "prefetcht0 [{b} + {pf} + 1024]",
+            "prefetcht0 [{b} + {pf} + 1088]",
+            "prefetcht0 [{b} + {pf} + 1152]",
+            "prefetcht0 [{b} + {pf} + 1216]",
+            "prefetcht0 [{b} + {pf} + 1280]",
+            "prefetcht0 [{b} + {pf} + 1344]",
+            "prefetcht0 [{b} + {pf} + 1408]",
+            "prefetcht0 [{b} + {pf} + 1472]",
+            "prefetcht0 [{b} + {pf} + 1536]",
+            "prefetcht0 [{b} + {pf} + 1600]",
+            "prefetcht0 [{b} + {pf} + 1664]",
+            "prefetcht0 [{b} + {pf} + 1728]",
+            "prefetcht0 [{b} + {pf} + 1792]",
+            "prefetcht0 [{b} + {pf} + 1856]",
+            "prefetcht0 [{b} + {pf} + 1920]",
+            "prefetcht0 [{b} + {pf} + 1984]",
             "tdpbf16ps tmm1, tmm4, tmm7",
             "add {a0}, 1024",
             "add {b}, 2048",
@@ -328,6 +451,7 @@ mod x86 {
             c = in(reg) c,
             cs = in(reg) CSTRIDE,
             s = in(reg) 64usize,
+            pf = in(reg) PREFETCH,
             a0 = inout(reg) a0 => _,
             b = inout(reg) b => _,
             n = inout(reg) kch => _,

@@ -9,26 +9,36 @@
 //!   `[block][k][12]`, so the micro-kernel broadcasts from one pointer;
 //! - micro-kernel: 12 x 32 accumulators (24 zmm), one FMA chain per output
 //!   element and K block, in k order, then added to the running sum;
-//! - K blocked by `KC = 256` (a 32 KiB weight micro-panel stays in L1 while
-//!   all row blocks pass over it), rows blocked by `MC = 192`.
+//! - K blocked by `KC = 128` (a 16 KiB weight micro-panel stays in L1 while
+//!   all row blocks pass over it; 128 measured slightly faster than 256 in 2
+//!   of 2 paired runs), rows blocked by `MC = 192`;
+//! - work units of `MC` rows x 128 columns, taken dynamically by the pool.
 //!
 //! Each output element is computed by exactly one thread as the same sum
 //! `((b + S_0) + S_1) + ...` of K-block FMA chains `S_i`, so results are
 //! identical for every thread count.
 
 use crate::bf16::round_to_bf16;
+#[cfg(target_arch = "x86_64")]
+use crate::pool::wait_until;
 use crate::scratch::AVec;
 #[cfg(target_arch = "x86_64")]
-use crate::util::{div_ceil, partition, split, SendPtr};
+use crate::util::{div_ceil, SendPtr};
 #[cfg(target_arch = "x86_64")]
 use crate::Pool;
+#[cfg(target_arch = "x86_64")]
+use std::sync::atomic::{AtomicUsize, Ordering};
 
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub(crate) const MR: usize = 12;
 pub(crate) const NR: usize = 32;
 #[cfg(target_arch = "x86_64")]
-const KC: usize = 256;
+const KC: usize = 128;
 #[cfg(target_arch = "x86_64")]
 const MC: usize = 16 * MR;
+/// Column panels per work unit (128 columns).
+#[cfg(target_arch = "x86_64")]
+const GROUP: usize = 4;
 
 /// Packs `w` (`[k, n]` row-major) into `[panel][k][NR]`, optionally rounding
 /// every weight to bf16 first.
@@ -72,37 +82,54 @@ pub(crate) fn forward(
     let outp = SendPtr::new(out.as_mut_ptr());
     let bp = SendPtr::from_const(packed.as_ptr());
     let biasp = SendPtr::from_const(bias.as_ptr());
-    let barrier = pool.barrier();
-    pool.run(|part, parts| {
-        // Phase 1: each part packs its share of the row blocks.
-        for blk in split(blocks, parts, part) {
+    // Work units: MC rows x GROUP panels; small enough that a descheduled
+    // thread holds up little, big enough to amortise the hand-out.
+    let row_chunks = div_ceil(blocks, MC / MR);
+    let col_groups = div_ceil(panels, GROUP);
+    let units = row_chunks * col_groups;
+    let next_pack = AtomicUsize::new(0);
+    let packed_blocks = AtomicUsize::new(0);
+    let next_unit = AtomicUsize::new(0);
+    pool.run_job(&|| {
+        // Phase 1: pack row blocks of the activations.
+        loop {
+            let blk = next_pack.fetch_add(1, Ordering::Relaxed);
+            if blk >= blocks {
+                break;
+            }
             // SAFETY: block `blk` of the scratch (k*MR floats) is written by
-            // this part only; x holds m*k floats (checked by the caller).
+            // the one thread that took it; x holds m*k floats (checked by
+            // the caller).
             unsafe {
                 pack_block(xs.get(), m, k, blk, apack.get().add(blk * k * MR), round);
             }
+            packed_blocks.fetch_add(1, Ordering::Release);
         }
-        barrier.wait();
-        // Phase 2: every part reads all packed rows it needs; writes go to
-        // disjoint output tiles (its own row blocks or column panels).
-        let (rows, cols) = partition(blocks, panels, parts, part);
-        if rows.is_empty() || cols.is_empty() {
-            return;
-        }
-        // SAFETY: the CPU has AVX-512F (checked when the kernel was chosen);
-        // pointers and sizes come from checked slices.
-        unsafe {
-            compute(
-                apack.get(),
-                bp.get(),
-                biasp.get(),
-                outp.get(),
-                m,
-                k,
-                n,
-                rows,
-                cols,
-            );
+        wait_until(|| packed_blocks.load(Ordering::Acquire) == blocks);
+        // Phase 2: output tiles; every unit writes its own rows x columns.
+        loop {
+            let u = next_unit.fetch_add(1, Ordering::Relaxed);
+            if u >= units {
+                break;
+            }
+            let (rc, cg) = (u / col_groups, u % col_groups);
+            let rows = rc * (MC / MR)..((rc + 1) * (MC / MR)).min(blocks);
+            let cols = cg * GROUP..((cg + 1) * GROUP).min(panels);
+            // SAFETY: the CPU has AVX-512F (checked when the kernel was
+            // chosen); pointers and sizes come from checked slices.
+            unsafe {
+                compute(
+                    apack.get(),
+                    bp.get(),
+                    biasp.get(),
+                    outp.get(),
+                    m,
+                    k,
+                    n,
+                    rows,
+                    cols,
+                );
+            }
         }
     });
 }
@@ -153,6 +180,7 @@ unsafe fn compute(
     let row1 = (blocks.end * MR).min(m);
     let mut ic = row0;
     while ic < row1 {
+        // A unit spans at most MC rows; the loop stays general.
         let mc = MC.min(row1 - ic);
         let mut pc = 0;
         while pc < k {

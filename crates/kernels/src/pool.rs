@@ -6,6 +6,13 @@
 //! the OS for every one, would cost a visible share of the step. Workers spin
 //! briefly on an atomic before they sleep on a condvar, so back-to-back
 //! matmuls find them awake, while an idle pool costs no CPU.
+//!
+//! Jobs are self-scheduling: every thread that joins a job takes work units
+//! from shared counters until none are left, and the caller never waits for
+//! a worker that has not joined yet. On a VM whose 2 vCPUs are shared with
+//! other processes a descheduled worker then costs at most the unit it
+//! holds, not the whole matmul (with a static split the measured step time
+//! on a loaded machine was worse with 2 threads than with 1).
 
 use std::cell::{Cell, UnsafeCell};
 use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
@@ -20,37 +27,42 @@ use crate::KernelError;
 /// 50-100 us, longer than the gap between two matmuls of one forward pass.
 const SPIN: u32 = 1 << 14;
 
-type Job = dyn Fn(usize) + Sync;
+/// `claim` layout: job epoch in the high 32 bits, `CLOSED` flag, then the
+/// number of workers currently inside the job.
+const CLOSED: u64 = 1 << 31;
+const ACTIVE: u64 = CLOSED - 1;
+
+type Job = dyn Fn() + Sync;
 
 struct Shared {
     threads: usize,
     /// Bumped (under `lock`) each time a job is published.
     epoch: AtomicU64,
-    /// Workers that have not finished the current job.
-    pending: AtomicUsize,
+    /// Who may still join the current job; see `CLOSED`.
+    claim: AtomicU64,
     shutdown: AtomicBool,
-    panicked: AtomicBool,
-    /// The current job; written only while no worker runs (pending == 0),
-    /// read by workers after they observe the epoch bump (Acquire).
+    /// The first panic payload of a worker in the current job.
+    panic: Mutex<Option<Box<dyn std::any::Any + Send>>>,
+    /// The current job; written only by the publishing caller while no
+    /// worker is inside a job (claim closed and active == 0).
     job: UnsafeCell<Option<*const Job>>,
     lock: Mutex<()>,
     start: Condvar,
     done: Condvar,
-    barrier: SpinBarrier,
 }
 
 // SAFETY: `job` is only written by the thread holding `Pool::run_lock` while
-// no worker reads it (between jobs), and the pointee is `Sync`.
+// no worker is inside a job (see `claim`), and the pointee is `Sync`.
 unsafe impl Sync for Shared {}
 unsafe impl Send for Shared {}
 
 /// A persistent pool of worker threads for the kernels.
 ///
-/// `threads` counts the calling thread: a pool of 2 has one worker thread,
-/// and [`Pool::run`] runs part 0 on the caller. Worker `i` is pinned to the
-/// `i`-th CPU of the process's affinity mask (Linux; best effort, silently
-/// unpinned where the OS refuses). The caller is never pinned: the pool must
-/// not change the affinity of a thread it does not own.
+/// `threads` counts the calling thread: a pool of 2 has one worker thread.
+/// Worker `i` is pinned to the `i`-th CPU of the process's affinity mask
+/// (Linux; best effort, silently unpinned where the OS refuses). The caller
+/// is never pinned: the pool must not change the affinity of a thread it
+/// does not own.
 ///
 /// One job runs at a time; concurrent [`Pool::run`] calls from different
 /// threads queue up. Calling `run` (or a kernel's `forward`) from inside a
@@ -61,11 +73,10 @@ unsafe impl Send for Shared {}
 /// use std::sync::atomic::{AtomicUsize, Ordering};
 /// let pool = mgdt_kernels::Pool::new(2)?;
 /// let sum = AtomicUsize::new(0);
-/// pool.run(|part, parts| {
-///     assert_eq!(parts, 2);
+/// pool.run(4, |part| {
 ///     sum.fetch_add(part + 1, Ordering::Relaxed);
 /// });
-/// assert_eq!(sum.into_inner(), 3);
+/// assert_eq!(sum.into_inner(), 1 + 2 + 3 + 4);
 /// # Ok::<(), mgdt_kernels::KernelError>(())
 /// ```
 pub struct Pool {
@@ -94,14 +105,13 @@ impl Pool {
         let shared = Arc::new(Shared {
             threads,
             epoch: AtomicU64::new(0),
-            pending: AtomicUsize::new(0),
+            claim: AtomicU64::new(CLOSED),
             shutdown: AtomicBool::new(false),
-            panicked: AtomicBool::new(false),
+            panic: Mutex::new(None),
             job: UnsafeCell::new(None),
             lock: Mutex::new(()),
             start: Condvar::new(),
             done: Condvar::new(),
-            barrier: SpinBarrier::new(threads),
         });
         let cpus = allowed_cpus();
         let mut pool = Pool {
@@ -110,20 +120,17 @@ impl Pool {
             run_lock: Mutex::new(()),
             scratch: Mutex::new(Scratch::default()),
         };
-        for part in 1..threads {
+        for index in 1..threads {
             let shared = shared.clone();
             let cpu = if cpus.is_empty() {
                 None
             } else {
-                Some(cpus[part % cpus.len()])
+                Some(cpus[index % cpus.len()])
             };
             let handle = std::thread::Builder::new()
-                .name(format!("mgdt-kernels-{part}"))
-                .spawn(move || worker(shared, part, cpu))
-                .map_err(|source| KernelError::Spawn {
-                    index: part,
-                    source,
-                })?;
+                .name(format!("mgdt-kernels-{index}"))
+                .spawn(move || worker(shared, cpu))
+                .map_err(|source| KernelError::Spawn { index, source })?;
             // Pushed one by one so Drop joins the ones already started if a
             // later spawn fails.
             pool.handles.push(handle);
@@ -146,22 +153,23 @@ impl Pool {
         self.shared.threads
     }
 
-    /// Runs `f(part, parts)` once for every `part` in `0..parts`
-    /// (`parts == self.threads()`), concurrently, and returns when all are
-    /// done. Part 0 runs on the calling thread.
+    /// Runs `f(part)` exactly once for every `part` in `0..parts` and
+    /// returns when all are done. Parts are handed out dynamically to the
+    /// threads that are running (the caller always takes part), so a part
+    /// must not wait for another part.
     ///
     /// # Panics
-    /// Re-raises a panic of any part (after all parts finished); panics when
+    /// Re-raises a panic of any part (after the job finished); panics when
     /// called from inside a job of this same pool.
-    pub fn run<F: Fn(usize, usize) + Sync>(&self, f: F) {
-        let parts = self.threads();
-        self.dispatch(&|part| f(part, parts));
-    }
-
-    /// The barrier all parts of the current job may use (every part must
-    /// call it the same number of times).
-    pub(crate) fn barrier(&self) -> &SpinBarrier {
-        &self.shared.barrier
+    pub fn run<F: Fn(usize) + Sync>(&self, parts: usize, f: F) {
+        let next = AtomicUsize::new(0);
+        self.run_job(&|| loop {
+            let part = next.fetch_add(1, Ordering::Relaxed);
+            if part >= parts {
+                break;
+            }
+            f(part);
+        });
     }
 
     /// Locks the pool's scratch buffers for one kernel call.
@@ -177,13 +185,17 @@ impl Pool {
         }
     }
 
-    fn dispatch(&self, f: &(dyn Fn(usize) + Sync + '_)) {
+    /// Runs `f` on the calling thread and on every worker that wakes up
+    /// before the caller's own `f` returns; returns once every thread that
+    /// joined has left. `f` must take its work from shared counters and
+    /// must finish all of it even if it runs on the caller alone.
+    pub(crate) fn run_job(&self, f: &(dyn Fn() + Sync + '_)) {
         self.assert_not_in_job();
         let me = Arc::as_ptr(&self.shared) as usize;
         let shared = &*self.shared;
         if shared.threads == 1 {
             let prev = IN_JOB.with(|c| c.replace(me));
-            let r = catch_unwind(AssertUnwindSafe(|| f(0)));
+            let r = catch_unwind(AssertUnwindSafe(f));
             IN_JOB.with(|c| c.set(prev));
             if let Err(e) = r {
                 resume_unwind(e);
@@ -192,43 +204,48 @@ impl Pool {
         }
         let _serial = self.run_lock.lock().unwrap_or_else(|e| e.into_inner());
         // SAFETY: the lifetime of `f` is erased for the workers; this
-        // function does not return (or unwind) before every worker has
-        // finished with it, see the wait below.
+        // function does not return (or unwind) before every worker that
+        // joined has left, and no worker can join after `CLOSED` is set.
         let ptr: *const Job =
-            unsafe { std::mem::transmute::<&(dyn Fn(usize) + Sync + '_), &'static Job>(f) };
+            unsafe { std::mem::transmute::<&(dyn Fn() + Sync + '_), &'static Job>(f) };
         {
             let _g = shared.lock.lock().unwrap_or_else(|e| e.into_inner());
-            // SAFETY: no worker runs a job now (pending == 0 after the last
-            // wait), so nobody reads `job` concurrently.
+            let epoch = shared.epoch.load(Ordering::Relaxed) + 1;
+            // SAFETY: the previous job is closed with no worker inside.
             unsafe { *shared.job.get() = Some(ptr) };
-            shared.panicked.store(false, Ordering::Relaxed);
-            shared.pending.store(shared.threads - 1, Ordering::Relaxed);
-            shared.epoch.fetch_add(1, Ordering::Release);
+            shared
+                .claim
+                .store((epoch & 0xffff_ffff) << 32, Ordering::Release);
+            shared.epoch.store(epoch, Ordering::Release);
             shared.start.notify_all();
         }
         let prev = IN_JOB.with(|c| c.replace(me));
-        let mine = catch_unwind(AssertUnwindSafe(|| f(0)));
+        let mine = catch_unwind(AssertUnwindSafe(f));
         IN_JOB.with(|c| c.set(prev));
-        // Wait for the workers: spin first (they usually finish within
-        // microseconds of us), then sleep.
+        shared.claim.fetch_or(CLOSED, Ordering::AcqRel);
         let mut spins = 0u32;
-        while shared.pending.load(Ordering::Acquire) != 0 && spins < SPIN {
+        while shared.claim.load(Ordering::Acquire) & ACTIVE != 0 && spins < SPIN {
             std::hint::spin_loop();
             spins += 1;
         }
-        if shared.pending.load(Ordering::Acquire) != 0 {
+        if shared.claim.load(Ordering::Acquire) & ACTIVE != 0 {
             let mut g = shared.lock.lock().unwrap_or_else(|e| e.into_inner());
-            while shared.pending.load(Ordering::Acquire) != 0 {
+            while shared.claim.load(Ordering::Acquire) & ACTIVE != 0 {
                 g = shared.done.wait(g).unwrap_or_else(|e| e.into_inner());
             }
         }
-        // SAFETY: all workers are done with the job.
+        // SAFETY: closed, and no worker is inside.
         unsafe { *shared.job.get() = None };
         if let Err(e) = mine {
             resume_unwind(e);
         }
-        if shared.panicked.load(Ordering::Relaxed) {
-            panic!("a mgdt_kernels::Pool worker panicked while running a job");
+        let worker_panic = shared
+            .panic
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take();
+        if let Some(e) = worker_panic {
+            resume_unwind(e);
         }
     }
 }
@@ -255,10 +272,11 @@ impl std::fmt::Debug for Pool {
     }
 }
 
-fn worker(shared: Arc<Shared>, part: usize, cpu: Option<usize>) {
+fn worker(shared: Arc<Shared>, cpu: Option<usize>) {
     if let Some(cpu) = cpu {
         pin_to(cpu);
     }
+    let pool_addr = Arc::as_ptr(&shared) as usize;
     let mut seen = 0u64;
     loop {
         let mut spins = 0u32;
@@ -282,63 +300,58 @@ fn worker(shared: Arc<Shared>, part: usize, cpu: Option<usize>) {
         if shared.shutdown.load(Ordering::Acquire) {
             return;
         }
-        // SAFETY: the job was published before the epoch bump we observed
-        // with Acquire, and stays valid until we decrement `pending`.
+        if !try_join(&shared, epoch) {
+            // Too late: the caller already finished this job.
+            continue;
+        }
+        // SAFETY: joined an open job of this epoch, so the caller keeps the
+        // pointer valid until we leave (Acquire on `claim` orders the read).
         let job = unsafe { *shared.job.get() };
         if let Some(job) = job {
-            let pool_addr = Arc::as_ptr(&shared) as usize;
             let prev = IN_JOB.with(|c| c.replace(pool_addr));
-            // SAFETY: see above.
-            let r = catch_unwind(AssertUnwindSafe(|| unsafe { (*job)(part) }));
+            // SAFETY: as above.
+            let r = catch_unwind(AssertUnwindSafe(|| unsafe { (*job)() }));
             IN_JOB.with(|c| c.set(prev));
-            if r.is_err() {
-                shared.panicked.store(true, Ordering::Relaxed);
+            if let Err(e) = r {
+                let mut slot = shared.panic.lock().unwrap_or_else(|e| e.into_inner());
+                slot.get_or_insert(e);
             }
         }
-        if shared.pending.fetch_sub(1, Ordering::AcqRel) == 1 {
+        let before = shared.claim.fetch_sub(1, Ordering::AcqRel);
+        if before & CLOSED != 0 && before & ACTIVE == 1 {
             let _g = shared.lock.lock().unwrap_or_else(|e| e.into_inner());
             shared.done.notify_all();
         }
     }
 }
 
-/// A reusable barrier for the parts of one job: spins, then yields, so a
-/// descheduled part (2 shared vCPUs) does not make the others burn a whole
-/// time slice.
-pub(crate) struct SpinBarrier {
-    n: usize,
-    count: AtomicUsize,
-    generation: AtomicUsize,
-}
-
-impl SpinBarrier {
-    fn new(n: usize) -> SpinBarrier {
-        SpinBarrier {
-            n,
-            count: AtomicUsize::new(0),
-            generation: AtomicUsize::new(0),
+/// Enters the job of `epoch` unless it is closed (or already replaced).
+fn try_join(shared: &Shared, epoch: u64) -> bool {
+    let mut v = shared.claim.load(Ordering::Acquire);
+    loop {
+        if v >> 32 != epoch & 0xffff_ffff || v & CLOSED != 0 {
+            return false;
+        }
+        match shared
+            .claim
+            .compare_exchange_weak(v, v + 1, Ordering::AcqRel, Ordering::Acquire)
+        {
+            Ok(_) => return true,
+            Err(now) => v = now,
         }
     }
+}
 
-    /// Blocks until all `n` parts of the job have called `wait`.
-    pub(crate) fn wait(&self) {
-        if self.n == 1 {
-            return;
-        }
-        let gen = self.generation.load(Ordering::Acquire);
-        if self.count.fetch_add(1, Ordering::AcqRel) + 1 == self.n {
-            self.count.store(0, Ordering::Relaxed);
-            self.generation.fetch_add(1, Ordering::Release);
+/// Waits (spinning, then yielding the CPU) until `done()`; for the short
+/// waits inside a job, e.g. for the activations to be packed.
+pub(crate) fn wait_until(done: impl Fn() -> bool) {
+    let mut spins = 0u32;
+    while !done() {
+        if spins < SPIN {
+            std::hint::spin_loop();
+            spins += 1;
         } else {
-            let mut spins = 0u32;
-            while self.generation.load(Ordering::Acquire) == gen {
-                if spins < SPIN {
-                    std::hint::spin_loop();
-                    spins += 1;
-                } else {
-                    std::thread::yield_now();
-                }
-            }
+            std::thread::yield_now();
         }
     }
 }

@@ -3,11 +3,14 @@
 //!
 //! The output is cut into a fixed grid of `CHUNK x CHUNK` blocks that does
 //! not depend on the thread count, and each block is one single-threaded
-//! `gemm` call; the parts of a job take whole blocks. So every element sees
+//! `gemm` call; the pool's threads take whole blocks. So every element sees
 //! exactly the same call, and results are identical for every thread count.
 
 use crate::bf16::round_to_bf16;
-use crate::util::{div_ceil, split, SendPtr};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use crate::pool::wait_until;
+use crate::util::{div_ceil, SendPtr};
 use crate::Pool;
 
 const CHUNK: usize = 256;
@@ -39,11 +42,18 @@ pub(crate) fn forward(
     let row_chunks = div_ceil(m, CHUNK);
     let col_chunks = div_ceil(n, CHUNK);
     let units = row_chunks * col_chunks;
-    let barrier = pool.barrier();
-    pool.run(|part, parts| {
+    let next_row = AtomicUsize::new(0);
+    let rounded_rows = AtomicUsize::new(0);
+    let next_unit = AtomicUsize::new(0);
+    pool.run_job(&|| {
         if round {
-            for row in split(m, parts, part) {
-                // SAFETY: rows are disjoint per part; sizes checked by caller.
+            loop {
+                let row = next_row.fetch_add(1, Ordering::Relaxed);
+                if row >= m {
+                    break;
+                }
+                // SAFETY: each row is taken by one thread; sizes checked by
+                // the caller.
                 unsafe {
                     let src = std::slice::from_raw_parts(xs.get().add(row * k), k);
                     let dst = std::slice::from_raw_parts_mut(lhs.get().add(row * k), k);
@@ -51,10 +61,15 @@ pub(crate) fn forward(
                         *d = round_to_bf16(s);
                     }
                 }
+                rounded_rows.fetch_add(1, Ordering::Release);
             }
-            barrier.wait();
+            wait_until(|| rounded_rows.load(Ordering::Acquire) == m);
         }
-        for unit in split(units, parts, part) {
+        loop {
+            let unit = next_unit.fetch_add(1, Ordering::Relaxed);
+            if unit >= units {
+                break;
+            }
             let r0 = (unit / col_chunks) * CHUNK;
             let c0 = (unit % col_chunks) * CHUNK;
             let rows = CHUNK.min(m - r0);

@@ -11,15 +11,33 @@ fn every_part_runs_once_per_job() {
     for threads in 1..=3 {
         let pool = Pool::new(threads).unwrap();
         assert_eq!(pool.threads(), threads);
-        for _ in 0..200 {
-            let hits: Vec<AtomicUsize> = (0..threads).map(|_| AtomicUsize::new(0)).collect();
-            pool.run(|part, parts| {
-                assert_eq!(parts, threads);
+        for job in 0..300 {
+            let parts = job % 7; // 0 parts, fewer and more parts than threads
+            let hits: Vec<AtomicUsize> = (0..parts).map(|_| AtomicUsize::new(0)).collect();
+            pool.run(parts, |part| {
                 hits[part].fetch_add(1, Ordering::Relaxed);
             });
             assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1));
         }
     }
+}
+
+#[test]
+fn workers_take_part_in_jobs() {
+    // Parts that take a while give the worker time to wake and join.
+    let pool = Pool::new(2).unwrap();
+    let ids = std::sync::Mutex::new(std::collections::HashSet::new());
+    for _ in 0..20 {
+        pool.run(8, |_| {
+            std::thread::sleep(std::time::Duration::from_millis(2));
+            ids.lock().unwrap().insert(std::thread::current().id());
+        });
+    }
+    assert_eq!(
+        ids.into_inner().unwrap().len(),
+        2,
+        "the worker never ran a part"
+    );
 }
 
 #[test]
@@ -35,7 +53,7 @@ fn zero_threads_is_an_error() {
 fn a_worker_panic_reaches_the_caller_and_the_pool_survives() {
     let pool = Pool::new(2).unwrap();
     let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        pool.run(|part, _| {
+        pool.run(2, |part| {
             if part == 1 {
                 panic!("boom in part 1");
             }
@@ -43,20 +61,18 @@ fn a_worker_panic_reaches_the_caller_and_the_pool_survives() {
     }));
     assert!(r.is_err());
     let n = AtomicUsize::new(0);
-    pool.run(|_, _| {
+    pool.run(5, |_| {
         n.fetch_add(1, Ordering::Relaxed);
     });
-    assert_eq!(n.into_inner(), 2);
+    assert_eq!(n.into_inner(), 5);
 }
 
 #[test]
 fn reentrant_use_panics_instead_of_deadlocking() {
     let pool = Pool::new(2).unwrap();
     let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        pool.run(|part, _| {
-            if part == 0 {
-                pool.run(|_, _| {});
-            }
+        pool.run(1, |_| {
+            pool.run(1, |_| {});
         })
     }));
     let msg = r.unwrap_err();
@@ -76,7 +92,7 @@ fn concurrent_callers_are_serialised() {
         for _ in 0..3 {
             s.spawn(|| {
                 for _ in 0..100 {
-                    pool.run(|_, _| {
+                    pool.run(2, |_| {
                         total.fetch_add(1, Ordering::Relaxed);
                     });
                 }
@@ -126,4 +142,11 @@ fn bf16_rounding_matches_half_crate() {
     for _ in 0..1_000_000 {
         check(f32::from_bits(rng.random::<u32>()));
     }
+}
+
+#[test]
+fn layers_and_pools_can_be_shared_across_threads() {
+    fn send_sync<T: Send + Sync>() {}
+    send_sync::<Pool>();
+    send_sync::<mgdt_kernels::PackedLinear>();
 }

@@ -31,8 +31,8 @@ pub mod weights;
 pub use config::Config;
 pub use error::{Error, Result};
 pub use model::{
-    Attention, Block, Embeddings, Inputs, LayerNorm, Linear, Mlp, MultiGameDecisionTransformer,
-    Outputs,
+    Attention, Block, Embeddings, Inputs, LayerNorm, Linear, MatmulBackend, Mlp,
+    MultiGameDecisionTransformer, Outputs, Precision,
 };
 pub use policy::{FirstPass, PrefixCache};
 pub use weights::Weights;

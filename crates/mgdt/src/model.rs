@@ -1,7 +1,11 @@
 //! The forward pass, one struct per block of the reference (Haiku module
 //! names in the doc comments), as `spec/mgdt.md` describes it.
 
+use std::sync::Arc;
+
 use candle_core::{DType, Device, Tensor, D};
+pub use mgdt_kernels::Precision;
+use mgdt_kernels::{PackedLinear, Pool};
 
 use crate::config::Config;
 use crate::error::{Error, Result};
@@ -14,11 +18,51 @@ pub const LAYER_NORM_EPS: f64 = 1e-5;
 /// The value masked attention logits are set to (the reference uses -1e30, not -inf).
 pub const MASK_VALUE: f64 = -1e30;
 
+/// How the weight matmuls of the model run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MatmulBackend {
+    /// candle's own matmul on the weights as stored (the plain reference path).
+    Candle,
+    /// The weights packed once at load for the `mgdt-kernels` kernels:
+    /// `F32` is exact (AVX-512 where the CPU has it, else a portable
+    /// kernel), `Bf16` is the fast mode (bf16 weights and activations, f32
+    /// accumulation; AMX where the CPU has it).
+    Packed {
+        /// Arithmetic of the matmuls.
+        precision: Precision,
+        /// Worker threads (0: one per available core).
+        threads: usize,
+    },
+}
+
+impl MatmulBackend {
+    /// The exact packed backend on every core.
+    pub fn exact() -> Self {
+        MatmulBackend::Packed {
+            precision: Precision::F32,
+            threads: 0,
+        }
+    }
+}
+
+#[derive(Clone)]
+struct Packed {
+    linear: Arc<PackedLinear>,
+    pool: Arc<Pool>,
+}
+
+impl std::fmt::Debug for Packed {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.linear.fmt(f)
+    }
+}
+
 /// `hk.Linear`: `y = x @ w + b`, with `w` stored `[in, out]`.
 #[derive(Debug, Clone)]
 pub struct Linear {
     w: Tensor,
     b: Tensor,
+    packed: Option<Packed>,
 }
 
 impl Linear {
@@ -26,7 +70,19 @@ impl Linear {
         Ok(Self {
             w: weights.get(&format!("{module}/w"))?.clone(),
             b: weights.get(&format!("{module}/b"))?.clone(),
+            packed: None,
         })
+    }
+
+    fn pack(&mut self, precision: Precision, pool: &Arc<Pool>) -> Result<()> {
+        let (k, n) = self.w.dims2()?;
+        let w: Vec<f32> = self.w.flatten_all()?.to_vec1()?;
+        let b: Vec<f32> = self.b.to_vec1()?;
+        self.packed = Some(Packed {
+            linear: Arc::new(PackedLinear::new(&w, Some(&b), k, n, precision)),
+            pool: pool.clone(),
+        });
+        Ok(())
     }
 
     /// Applies the layer over the last axis of `x` (any leading shape).
@@ -34,12 +90,21 @@ impl Linear {
         let dims = x.dims().to_vec();
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let inner = dims[dims.len() - 1];
-        let y = x
-            .reshape((rows, inner))?
-            .matmul(&self.w)?
-            .broadcast_add(&self.b)?;
+        let n = self.w.dim(1)?;
+        let y = match &self.packed {
+            None => x
+                .reshape((rows, inner))?
+                .matmul(&self.w)?
+                .broadcast_add(&self.b)?,
+            Some(p) => {
+                let xs: Vec<f32> = x.flatten_all()?.to_vec1()?;
+                let mut out = vec![0f32; rows * n];
+                p.linear.forward(&xs, rows, &mut out, &p.pool);
+                Tensor::from_vec(out, (rows, n), &Device::Cpu)?
+            }
+        };
         let mut out = dims;
-        *out.last_mut().expect("non-empty dims") = self.w.dim(1)?;
+        *out.last_mut().expect("non-empty dims") = n;
         Ok(y.reshape(out)?)
     }
 
@@ -51,6 +116,11 @@ impl Linear {
     /// The bias `[out]`.
     pub fn bias(&self) -> &Tensor {
         &self.b
+    }
+
+    /// The kernel the layer runs on, when packed.
+    pub fn kernel(&self) -> Option<mgdt_kernels::Kernel> {
+        self.packed.as_ref().map(|p| p.linear.kernel())
     }
 }
 
@@ -230,6 +300,7 @@ impl Embeddings {
             image_emb: Linear {
                 w: conv.reshape((patch_in, c.d_model))?,
                 b: weights.get(&format!("{EMBED}/image_emb/b"))?.clone(),
+                packed: None,
             },
             image_pos_enc: weights
                 .get(&format!("{ROOT}/image_pos_enc"))?
@@ -311,11 +382,56 @@ pub struct MultiGameDecisionTransformer {
     masked_fill: Tensor,
     /// `[N, 1]`, 0 for the return tokens that single_return_token drops.
     keep: Tensor,
+    backend: MatmulBackend,
 }
 
 impl MultiGameDecisionTransformer {
-    /// Builds the model from checked weights.
+    /// Builds the model from checked weights, on candle's matmul (the plain
+    /// reference path; see [`Self::with_backend`] for the packed kernels).
     pub fn new(weights: &Weights) -> Result<Self> {
+        Self::with_backend(weights, MatmulBackend::Candle)
+    }
+
+    /// Builds the model with its weight matmuls on `backend`; packing happens
+    /// here, once.
+    pub fn with_backend(weights: &Weights, backend: MatmulBackend) -> Result<Self> {
+        let mut model = Self::build(weights)?;
+        if let MatmulBackend::Packed { precision, threads } = backend {
+            let pool = match threads {
+                0 => Pool::with_default_threads(),
+                t => Pool::new(t),
+            }
+            .map_err(|e| Error::Config(format!("cannot start the matmul worker threads: {e}")))?;
+            let pool = Arc::new(pool);
+            model.embed.image_emb.pack(precision, &pool)?;
+            for block in &mut model.blocks {
+                for l in [
+                    &mut block.attn.query,
+                    &mut block.attn.key,
+                    &mut block.attn.value,
+                    &mut block.attn.linear,
+                    &mut block.mlp.linear,
+                    &mut block.mlp.linear_1,
+                ] {
+                    l.pack(precision, &pool)?;
+                }
+            }
+            model.ret_linear.pack(precision, &pool)?;
+            model.act_linear.pack(precision, &pool)?;
+            if let Some(r) = &mut model.rew_linear {
+                r.pack(precision, &pool)?;
+            }
+        }
+        model.backend = backend;
+        Ok(model)
+    }
+
+    /// The backend the weight matmuls run on.
+    pub fn backend(&self) -> MatmulBackend {
+        self.backend
+    }
+
+    fn build(weights: &Weights) -> Result<Self> {
         let c = weights.config().clone();
         let blocks = (0..c.num_layers)
             .map(|i| Block::load(weights, i, &c))
@@ -355,6 +471,7 @@ impl MultiGameDecisionTransformer {
             allowed,
             masked_fill,
             keep,
+            backend: MatmulBackend::Candle,
             config: c,
         })
     }

@@ -243,8 +243,8 @@ fn plot(s: &OfflineStats, out: &Path, kappa: f64) -> Result<()> {
             n,
         ))
         .with_panel(Panel::histogram(
-            &format!("P_offline(expert | R), final {}", s.expert_fraction),
-            "return R",
+            "P_offline(expert | R)",
+            &format!("return R (expert: final {} of episodes)", s.expert_fraction),
             "probability",
             start,
             1.0,

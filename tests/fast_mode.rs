@@ -1,0 +1,109 @@
+//! The fast mode (bf16 weights and activations, f32 accumulation) against the
+//! exact mode: its accuracy cost is measured and bounded.
+//!
+//! Bound (issue: "keep the KL of the action distribution <= 1e-3"): on the
+//! committed fixtures, for every window and timestep, KL(exact || fast) is at
+//! most 1e-3 for the action softmax (inverse temperature 1), for the sampled
+//! action distribution (top-percentile 50) wherever both modes keep the same
+//! actions, and for the tempered return distribution (softmax of 0.75 x logits).
+//!
+//! The top-percentile filter is discontinuous: where two logits straddle the
+//! median within the bf16 error, the two modes keep different action sets and
+//! the KL of the filtered distributions is infinite whatever the precision.
+//! Those rows are counted and printed (run with `--nocapture`), with the max
+//! abs logit error, for the README; they are not hidden.
+
+mod common;
+
+use mgdt::{Inputs, MatmulBackend, MultiGameDecisionTransformer, Precision, Weights};
+
+const KL_BOUND: f64 = 1e-3;
+
+fn kl(p: &[f64], q: &[f64]) -> f64 {
+    p.iter()
+        .zip(q)
+        .filter(|(&a, _)| a > 0.0)
+        .map(|(&a, &b)| if b > 0.0 { a * (a / b).ln() } else { f64::INFINITY })
+        .sum()
+}
+
+fn softmax(x: &[f32], t: f64) -> Vec<f64> {
+    let m = x.iter().map(|&v| f64::from(v) * t).fold(f64::NEG_INFINITY, f64::max);
+    let e: Vec<f64> = x.iter().map(|&v| (f64::from(v) * t - m).exp()).collect();
+    let s: f64 = e.iter().sum();
+    e.into_iter().map(|v| v / s).collect()
+}
+
+fn action_dist(x: &[f32]) -> Vec<f64> {
+    mtro::action::action_distribution(x, 1.0, 50.0)
+        .unwrap()
+        .into_iter()
+        .map(f64::from)
+        .collect()
+}
+
+#[test]
+fn bf16_stays_within_the_kl_bound_of_exact() {
+    for name in ["tiny", "tiny-alt"] {
+        let dir = common::fixture(name);
+        let w = Weights::load(dir.join("model.safetensors")).unwrap();
+        let exact = MultiGameDecisionTransformer::with_backend(&w, MatmulBackend::exact()).unwrap();
+        let fast = MultiGameDecisionTransformer::with_backend(
+            &w,
+            MatmulBackend::Packed { precision: Precision::Bf16, threads: 0 },
+        )
+        .unwrap();
+        let cases = common::read(&dir.join("cases.safetensors"));
+        let (obs, ret, act, rew) = (
+            cases["observations"].u8(),
+            cases["returns"].i32(),
+            cases["actions"].i32(),
+            cases["rewards"].f32(),
+        );
+        let x = Inputs {
+            batch: cases["observations"].shape[0],
+            observations: &obs,
+            returns: &ret,
+            actions: &act,
+            rewards: &rew,
+        };
+        let (a, b) = (exact.forward(&x).unwrap(), fast.forward(&x).unwrap());
+        let flat = |t: &candle_core::Tensor| -> Vec<Vec<f32>> {
+            let d = t.dims().to_vec();
+            t.reshape((d[0] * d[1], d[2])).unwrap().to_vec2().unwrap()
+        };
+        let mut worst_logit = 0f32;
+        let mut worst_kl = [0f64; 3];
+        let (mut rows, mut flips) = (0usize, 0usize);
+        for (which, (ta, tb)) in [(&a.action_logits, &b.action_logits), (&a.return_logits, &b.return_logits)]
+            .into_iter()
+            .enumerate()
+        {
+            for (ra, rb) in flat(ta).iter().zip(flat(tb).iter()) {
+                worst_logit = worst_logit.max(common::max_abs_diff(ra, rb));
+                if which == 0 {
+                    worst_kl[0] = worst_kl[0].max(kl(&softmax(ra, 1.0), &softmax(rb, 1.0)));
+                    let (pa, pb) = (action_dist(ra), action_dist(rb));
+                    rows += 1;
+                    if pa.iter().zip(&pb).any(|(x, y)| (*x > 0.0) != (*y > 0.0)) {
+                        flips += 1;
+                    } else {
+                        worst_kl[1] = worst_kl[1].max(kl(&pa, &pb));
+                    }
+                } else {
+                    worst_kl[2] = worst_kl[2].max(kl(&softmax(ra, 0.75), &softmax(rb, 0.75)));
+                }
+            }
+        }
+        println!(
+            "{name}: bf16 vs f32: max abs logit error {worst_logit:.2e}; max KL: action softmax {:.2e}, \
+             top-50% action distribution {:.2e} (kept sets differ in {flips} of {rows} rows), return {:.2e}",
+            worst_kl[0], worst_kl[1], worst_kl[2]
+        );
+        for (what, v) in ["action softmax", "top-50% action distribution", "return"].iter().zip(worst_kl) {
+            assert!(v <= KL_BOUND, "{name}: {what} KL {v} > {KL_BOUND}");
+        }
+        // The fast mode must really be another computation, or the bound says nothing.
+        assert!(worst_logit > 0.0, "bf16 gave bit-identical logits: is the fast path in use?");
+    }
+}

@@ -75,7 +75,11 @@ impl StrategySpec {
     }
 
     /// Builds one instance for `game` on a model with `grid`.
-    pub fn build(&self, game: &Game, grid: mtro::ReturnGrid) -> Result<Box<dyn TargetReturnStrategy>> {
+    pub fn build(
+        &self,
+        game: &Game,
+        grid: mtro::ReturnGrid,
+    ) -> Result<Box<dyn TargetReturnStrategy>> {
         match self {
             StrategySpec::Builtin {
                 name,
@@ -300,7 +304,9 @@ impl Agent {
         self.prepare(obs)?;
         let engine = self.engine.clone();
         let mut decided = engine.decide(&[&self.window], &mut [&mut self.state])?;
-        let d = decided.pop().ok_or_else(|| Error::Usage("no decision".into()))?;
+        let d = decided
+            .pop()
+            .ok_or_else(|| Error::Usage("no decision".into()))?;
         let action = d.action;
         self.last = Some(d);
         Ok(action)
@@ -309,8 +315,16 @@ impl Agent {
     /// Writes the observation into the window (before a decision).
     pub(crate) fn prepare(&mut self, obs: Observation<'_>) -> Result<()> {
         let frame = match obs.frame {
-            Frame::Rgb { data, width, height } => self.preprocessor.rgb(data, width, height)?,
-            Frame::Gray { data, width, height } => self.preprocessor.gray(data, width, height)?,
+            Frame::Rgb {
+                data,
+                width,
+                height,
+            } => self.preprocessor.rgb(data, width, height)?,
+            Frame::Gray {
+                data,
+                width,
+                height,
+            } => self.preprocessor.gray(data, width, height)?,
             Frame::Preprocessed(f) => f.to_vec(),
         };
         if self.started {

@@ -20,7 +20,9 @@ pub struct Engine {
 
 impl std::fmt::Debug for Engine {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Engine").field("config", self.config()).finish()
+        f.debug_struct("Engine")
+            .field("config", self.config())
+            .finish()
     }
 }
 
@@ -46,7 +48,11 @@ impl Engine {
     pub fn with_backend(weights: &Weights, backend: MatmulBackend) -> Result<Self> {
         let c = weights.config();
         if (c.image_height, c.image_width, c.image_channels)
-            != (rollout::preprocess::MODEL_FRAME_SIZE, rollout::preprocess::MODEL_FRAME_SIZE, 1)
+            != (
+                rollout::preprocess::MODEL_FRAME_SIZE,
+                rollout::preprocess::MODEL_FRAME_SIZE,
+                1,
+            )
         {
             return Err(Error::Usage(format!(
                 "the agent feeds 84 x 84 grayscale frames, but the model expects {} x {} x {}",
@@ -54,7 +60,9 @@ impl Engine {
             )));
         }
         Ok(Self {
-            model: Arc::new(MultiGameDecisionTransformer::with_backend(weights, backend)?),
+            model: Arc::new(MultiGameDecisionTransformer::with_backend(
+                weights, backend,
+            )?),
         })
     }
 
@@ -108,7 +116,11 @@ impl Engine {
 
     /// Steps many agents with one model call per pass: `observations[i]` goes
     /// to `agents[i]`.
-    pub fn step_batch(&self, agents: &mut [&mut Agent], observations: &[Observation<'_>]) -> Result<Vec<Action>> {
+    pub fn step_batch(
+        &self,
+        agents: &mut [&mut Agent],
+        observations: &[Observation<'_>],
+    ) -> Result<Vec<Action>> {
         if agents.len() != observations.len() {
             return Err(Error::Usage(format!(
                 "step_batch got {} agents but {} observations",
@@ -135,7 +147,11 @@ impl Engine {
     /// return from each state's strategy, then the last timestep's action
     /// logits with that return in timestep 0, and the top-percentile action
     /// draw. `states[i]` belongs to `windows[i]`.
-    pub fn decide(&self, windows: &[&Window], states: &mut [&mut PolicyState]) -> Result<Vec<Decision>> {
+    pub fn decide(
+        &self,
+        windows: &[&Window],
+        states: &mut [&mut PolicyState],
+    ) -> Result<Vec<Decision>> {
         let c = self.config();
         let (b, t, fl) = (windows.len(), c.window, c.frame_len());
         if b == 0 || states.len() != b {
@@ -163,10 +179,8 @@ impl Engine {
             .flat_map(|w| w[..fl].iter().copied())
             .collect();
         let first = self.model.first_pass(b, &first_frames)?;
-        let return_logits: Vec<Vec<f32>> = first
-            .return_logits
-            .to_vec2()
-            .map_err(mgdt::Error::from)?;
+        let return_logits: Vec<Vec<f32>> =
+            first.return_logits.to_vec2().map_err(mgdt::Error::from)?;
 
         let mut returns = vec![0i32; b * t];
         let mut targets = Vec::with_capacity(b);
@@ -195,10 +209,13 @@ impl Engine {
             .map_err(mgdt::Error::from)?;
 
         let mut out = Vec::with_capacity(b);
-        for (i, ((target, target_return), logits)) in targets.into_iter().zip(action_logits).enumerate() {
+        for (i, ((target, target_return), logits)) in
+            targets.into_iter().zip(action_logits).enumerate()
+        {
             let state = &mut states[i];
             let s = state.sampling;
-            let p_action = mtro::action::action_distribution(&logits, s.action_inv_temp, s.top_percentile)?;
+            let p_action =
+                mtro::action::action_distribution(&logits, s.action_inv_temp, s.top_percentile)?;
             let full = mtro::action::sample_action(&p_action, &mut state.rng)? as u8;
             out.push(Decision {
                 step: state.step,

@@ -3,8 +3,8 @@
 //! episodes with one model call per pass and step.
 
 use mtro::TraceRecord;
-use rollout::runner::{EpisodeStart, StepView};
 use rollout::env::splitmix64;
+use rollout::runner::{EpisodeStart, StepView};
 
 use crate::agent::{Decision, PolicyState, Sampling, StrategySpec};
 use crate::engine::Engine;
@@ -114,12 +114,15 @@ impl rollout::Agent for EvalAgent {
                 .slots
                 .get_mut(v.slot)
                 .and_then(Option::take)
-                .ok_or_else(|| Error::Usage(format!("slot {} acted before its episode began", v.slot)))?;
+                .ok_or_else(|| {
+                    Error::Usage(format!("slot {} acted before its episode began", v.slot))
+                })?;
             taken.push(slot);
         }
         let windows: Vec<_> = batch.iter().map(|v| v.window).collect();
         let result = {
-            let mut states: Vec<&mut PolicyState> = taken.iter_mut().map(|s| &mut s.state).collect();
+            let mut states: Vec<&mut PolicyState> =
+                taken.iter_mut().map(|s| &mut s.state).collect();
             self.engine.decide(&windows, &mut states)
         };
         if let Ok(decisions) = &result {

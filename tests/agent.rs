@@ -10,24 +10,36 @@ fn engine() -> Engine {
 }
 
 fn frame(seed: usize) -> Vec<u8> {
-    (0..84 * 84).map(|p| ((p * 31 + seed * 17) % 256) as u8).collect()
+    (0..84 * 84)
+        .map(|p| ((p * 31 + seed * 17) % 256) as u8)
+        .collect()
 }
 
 fn obs(f: &[u8], reward: f32) -> Observation<'_> {
-    Observation { frame: Frame::Preprocessed(f), reward }
+    Observation {
+        frame: Frame::Preprocessed(f),
+        reward,
+    }
 }
 
 #[test]
 fn decisions_are_well_formed() {
     let e = engine();
-    let mut agent = e.agent(AgentSpec::new("Breakout", StrategySpec::named("mgdt")).with_seed(3)).unwrap();
+    let mut agent = e
+        .agent(AgentSpec::new("Breakout", StrategySpec::named("mgdt")).with_seed(3))
+        .unwrap();
     let f = frame(1);
     for step in 1..=4u64 {
-        let action = agent.step(obs(&f, if step == 3 { 1.0 } else { 0.0 })).unwrap();
+        let action = agent
+            .step(obs(&f, if step == 3 { 1.0 } else { 0.0 }))
+            .unwrap();
         let d = agent.last_decision().unwrap();
         assert_eq!(d.step, step);
         assert_eq!(d.action, action);
-        assert!([0u8, 1, 3, 4].contains(&action.ale), "Breakout's minimal set");
+        assert!(
+            [0u8, 1, 3, 4].contains(&action.ale),
+            "Breakout's minimal set"
+        );
         let s: f32 = d.p_action.iter().sum();
         assert!((s - 1.0).abs() < 1e-5, "p_action sums to {s}");
         // top percentile 50: at most half of the 18 logits survive, the rest have p = 0.
@@ -50,7 +62,10 @@ fn an_agent_step_is_the_engine_decision_on_its_window() {
     agent.step(obs(&f, 0.0)).unwrap();
     let mine = agent.last_decision().unwrap().clone();
     let mut state = e.policy_state(&spec).unwrap();
-    let theirs = e.decide(&[agent.window()], &mut [&mut state]).unwrap().remove(0);
+    let theirs = e
+        .decide(&[agent.window()], &mut [&mut state])
+        .unwrap()
+        .remove(0);
     assert_eq!(mine.return_logits, theirs.return_logits);
     assert_eq!(mine.action_logits, theirs.action_logits);
     assert_eq!(mine.target_return, theirs.target_return);
@@ -62,7 +77,8 @@ fn batched_steps_match_single_steps() {
     let e = engine();
     let make = |i: u64| {
         let game = ["Breakout", "Pong", "MsPacman"][i as usize % 3];
-        e.agent(AgentSpec::new(game, StrategySpec::named("mgdt")).with_seed(100 + i)).unwrap()
+        e.agent(AgentSpec::new(game, StrategySpec::named("mgdt")).with_seed(100 + i))
+            .unwrap()
     };
     let mut batched: Vec<Agent> = (0..5).map(make).collect();
     let mut single: Vec<Agent> = (0..5).map(make).collect();
@@ -75,9 +91,15 @@ fn batched_steps_match_single_steps() {
         for (i, a) in single.iter_mut().enumerate() {
             let want = a.step(o[i]).unwrap();
             assert_eq!(got[i], want, "agent {i} step {step}");
-            let (db, ds) = (batched[i].last_decision().unwrap(), a.last_decision().unwrap());
+            let (db, ds) = (
+                batched[i].last_decision().unwrap(),
+                a.last_decision().unwrap(),
+            );
             let err = common::max_abs_diff(&db.action_logits, &ds.action_logits);
-            assert!(err < 1e-5, "batched vs single action logits differ by {err}");
+            assert!(
+                err < 1e-5,
+                "batched vs single action logits differ by {err}"
+            );
         }
     }
 }
@@ -85,16 +107,36 @@ fn batched_steps_match_single_steps() {
 #[test]
 fn raw_frames_of_any_size_are_preprocessed() {
     let e = engine();
-    let mut agent = e.agent(AgentSpec::new("Breakout", StrategySpec::named("mgdt"))).unwrap();
+    let mut agent = e
+        .agent(AgentSpec::new("Breakout", StrategySpec::named("mgdt")))
+        .unwrap();
     let rgb = vec![90u8; 250 * 160 * 3];
     agent
-        .step(Observation { frame: Frame::Rgb { data: &rgb, width: 160, height: 250 }, reward: 0.0 })
+        .step(Observation {
+            frame: Frame::Rgb {
+                data: &rgb,
+                width: 160,
+                height: 250,
+            },
+            reward: 0.0,
+        })
         .unwrap();
     // A flat frame stays flat through resize and JPEG: gray = round(0.2989*90+0.587*90+0.114*90).
-    assert!(agent.window().current_frame().iter().all(|&p| p == 89 || p == 90));
+    assert!(agent
+        .window()
+        .current_frame()
+        .iter()
+        .all(|&p| p == 89 || p == 90));
     let tiny = vec![0u8; 10 * 10];
     let err = agent
-        .step(Observation { frame: Frame::Gray { data: &tiny, width: 10, height: 10 }, reward: 0.0 })
+        .step(Observation {
+            frame: Frame::Gray {
+                data: &tiny,
+                width: 10,
+                height: 10,
+            },
+            reward: 0.0,
+        })
         .unwrap_err();
     assert!(err.to_string().contains("10"), "{err}");
 }
@@ -102,14 +144,26 @@ fn raw_frames_of_any_size_are_preprocessed() {
 #[test]
 fn configuration_errors_are_typed_and_clear() {
     let e = engine();
-    let err = e.agent(AgentSpec::new("Breakuot", StrategySpec::named("mgdt"))).unwrap_err();
-    assert!(err.to_string().contains("Breakout"), "close match listed: {err}");
+    let err = e
+        .agent(AgentSpec::new("Breakuot", StrategySpec::named("mgdt")))
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("Breakout"),
+        "close match listed: {err}"
+    );
 
-    let err = e.agent(AgentSpec::new("Pong", StrategySpec::named("greedy"))).unwrap_err();
+    let err = e
+        .agent(AgentSpec::new("Pong", StrategySpec::named("greedy")))
+        .unwrap_err();
     assert!(matches!(err, Error::Strategy(_)));
-    assert!(err.to_string().contains("mtro"), "valid names listed: {err}");
+    assert!(
+        err.to_string().contains("mtro"),
+        "valid names listed: {err}"
+    );
 
-    let err = e.agent(AgentSpec::new("Pong", StrategySpec::named("mtro"))).unwrap_err();
+    let err = e
+        .agent(AgentSpec::new("Pong", StrategySpec::named("mtro")))
+        .unwrap_err();
     assert!(err.to_string().to_lowercase().contains("stat"), "{err}");
 
     let mut n = vec![0u64; 120];

@@ -23,12 +23,21 @@ fn kl(p: &[f64], q: &[f64]) -> f64 {
     p.iter()
         .zip(q)
         .filter(|(&a, _)| a > 0.0)
-        .map(|(&a, &b)| if b > 0.0 { a * (a / b).ln() } else { f64::INFINITY })
+        .map(|(&a, &b)| {
+            if b > 0.0 {
+                a * (a / b).ln()
+            } else {
+                f64::INFINITY
+            }
+        })
         .sum()
 }
 
 fn softmax(x: &[f32], t: f64) -> Vec<f64> {
-    let m = x.iter().map(|&v| f64::from(v) * t).fold(f64::NEG_INFINITY, f64::max);
+    let m = x
+        .iter()
+        .map(|&v| f64::from(v) * t)
+        .fold(f64::NEG_INFINITY, f64::max);
     let e: Vec<f64> = x.iter().map(|&v| (f64::from(v) * t - m).exp()).collect();
     let s: f64 = e.iter().sum();
     e.into_iter().map(|v| v / s).collect()
@@ -50,7 +59,10 @@ fn bf16_stays_within_the_kl_bound_of_exact() {
         let exact = MultiGameDecisionTransformer::with_backend(&w, MatmulBackend::exact()).unwrap();
         let fast = MultiGameDecisionTransformer::with_backend(
             &w,
-            MatmulBackend::Packed { precision: Precision::Bf16, threads: 0 },
+            MatmulBackend::Packed {
+                precision: Precision::Bf16,
+                threads: 0,
+            },
         )
         .unwrap();
         let cases = common::read(&dir.join("cases.safetensors"));
@@ -75,9 +87,12 @@ fn bf16_stays_within_the_kl_bound_of_exact() {
         let mut worst_logit = 0f32;
         let mut worst_kl = [0f64; 3];
         let (mut rows, mut flips) = (0usize, 0usize);
-        for (which, (ta, tb)) in [(&a.action_logits, &b.action_logits), (&a.return_logits, &b.return_logits)]
-            .into_iter()
-            .enumerate()
+        for (which, (ta, tb)) in [
+            (&a.action_logits, &b.action_logits),
+            (&a.return_logits, &b.return_logits),
+        ]
+        .into_iter()
+        .enumerate()
         {
             for (ra, rb) in flat(ta).iter().zip(flat(tb).iter()) {
                 worst_logit = worst_logit.max(common::max_abs_diff(ra, rb));
@@ -100,10 +115,16 @@ fn bf16_stays_within_the_kl_bound_of_exact() {
              top-50% action distribution {:.2e} (kept sets differ in {flips} of {rows} rows), return {:.2e}",
             worst_kl[0], worst_kl[1], worst_kl[2]
         );
-        for (what, v) in ["action softmax", "top-50% action distribution", "return"].iter().zip(worst_kl) {
+        for (what, v) in ["action softmax", "top-50% action distribution", "return"]
+            .iter()
+            .zip(worst_kl)
+        {
             assert!(v <= KL_BOUND, "{name}: {what} KL {v} > {KL_BOUND}");
         }
         // The fast mode must really be another computation, or the bound says nothing.
-        assert!(worst_logit > 0.0, "bf16 gave bit-identical logits: is the fast path in use?");
+        assert!(
+            worst_logit > 0.0,
+            "bf16 gave bit-identical logits: is the fast path in use?"
+        );
     }
 }

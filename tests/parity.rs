@@ -26,7 +26,10 @@ struct Case {
 /// Both exact backends: candle's matmul and the packed f32 kernels.
 const EXACT: [MatmulBackend; 2] = [
     MatmulBackend::Candle,
-    MatmulBackend::Packed { precision: Precision::F32, threads: 0 },
+    MatmulBackend::Packed {
+        precision: Precision::F32,
+        threads: 0,
+    },
 ];
 
 fn load(name: &str, backend: MatmulBackend) -> Case {

@@ -158,7 +158,9 @@ impl Config {
                 return Err(Error::Config(format!("{name} must be positive, found 0")));
             }
         }
-        if self.image_height % self.patch_size != 0 || self.image_width % self.patch_size != 0 {
+        if !self.image_height.is_multiple_of(self.patch_size)
+            || !self.image_width.is_multiple_of(self.patch_size)
+        {
             return Err(Error::Config(format!(
                 "patch_size {} must divide the frame size {}x{}",
                 self.patch_size, self.image_height, self.image_width

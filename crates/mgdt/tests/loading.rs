@@ -63,16 +63,27 @@ fn a_misshaped_tensor_reports_expected_and_found() {
         e.2 = vec![64, 36]; // same number of values, wrong shape
     });
     let msg = Weights::load(&path).unwrap_err().to_string();
-    assert!(msg.contains(name) && msg.contains("[64, 36]") && msg.contains("[128, 18]"), "{msg}");
+    assert!(
+        msg.contains(name) && msg.contains("[64, 36]") && msg.contains("[128, 18]"),
+        "{msg}"
+    );
 }
 
 #[test]
 fn an_unknown_tensor_is_rejected() {
     let (_d, path) = rewritten(|t, _| {
-        t.push(("decision_transformer/extra/w".into(), Dtype::F32, vec![1], vec![0; 4]))
+        t.push((
+            "decision_transformer/extra/w".into(),
+            Dtype::F32,
+            vec![1],
+            vec![0; 4],
+        ))
     });
     let msg = Weights::load(&path).unwrap_err().to_string();
-    assert!(msg.contains("decision_transformer/extra/w") && msg.contains("edited.safetensors"), "{msg}");
+    assert!(
+        msg.contains("decision_transformer/extra/w") && msg.contains("edited.safetensors"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -92,13 +103,19 @@ fn config_metadata_is_required_and_checked() {
         m.remove("mgdt.num_heads");
     });
     let msg = Weights::load(&path).unwrap_err().to_string();
-    assert!(msg.contains("mgdt.num_heads") && msg.contains("missing"), "{msg}");
+    assert!(
+        msg.contains("mgdt.num_heads") && msg.contains("missing"),
+        "{msg}"
+    );
     // A config that disagrees with the tensors: every shape is checked against it.
     let (_d, path) = rewritten(|_, m| {
         m.insert("mgdt.num_layers".into(), "3".into());
     });
     let msg = Weights::load(&path).unwrap_err().to_string();
-    assert!(msg.contains("h2_"), "the first absent layer's tensor is named: {msg}");
+    assert!(
+        msg.contains("h2_"),
+        "the first absent layer's tensor is named: {msg}"
+    );
 }
 
 #[test]
@@ -108,7 +125,10 @@ fn truncated_and_missing_files_name_the_file() {
     let path = dir.path().join("cut.safetensors");
     std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
     let msg = Weights::load(&path).unwrap_err().to_string();
-    assert!(msg.contains("cut.safetensors") && msg.contains("not a valid safetensors"), "{msg}");
+    assert!(
+        msg.contains("cut.safetensors") && msg.contains("not a valid safetensors"),
+        "{msg}"
+    );
     std::fs::write(&path, b"definitely not safetensors").unwrap();
     assert!(matches!(Weights::load(&path), Err(Error::Format { .. })));
     let missing = dir.path().join("nope.safetensors");
@@ -118,7 +138,13 @@ fn truncated_and_missing_files_name_the_file() {
 
 #[test]
 fn saved_random_weights_load_back_identically() {
-    let c = Config { d_model: 64, num_heads: 1, num_layers: 1, window: 2, ..Config::tiny() };
+    let c = Config {
+        d_model: 64,
+        num_heads: 1,
+        num_layers: 1,
+        window: 2,
+        ..Config::tiny()
+    };
     let w = Weights::random(&c, 5).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("r.safetensors");
@@ -126,8 +152,20 @@ fn saved_random_weights_load_back_identically() {
     let back = Weights::load(&path).unwrap();
     assert_eq!(back.config(), &c);
     for (name, _) in mgdt::weights::expected_shapes(&c) {
-        let a: Vec<f32> = w.get(&name).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        let b: Vec<f32> = back.get(&name).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let a: Vec<f32> = w
+            .get(&name)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let b: Vec<f32> = back
+            .get(&name)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         assert_eq!(a, b, "{name}");
     }
 }

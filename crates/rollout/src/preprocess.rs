@@ -56,7 +56,7 @@ pub fn max_pool_into(a: &[u8], b: &[u8], out: &mut [u8]) -> Result<()> {
 /// f64, halves rounded away from zero). For an ALE RGB screen this gives
 /// exactly ALE's grayscale screen.
 pub fn rgb_to_gray(rgb: &[u8]) -> Result<Vec<u8>> {
-    if rgb.len() % 3 != 0 {
+    if !rgb.len().is_multiple_of(3) {
         return Err(RolloutError::InvalidInput(format!(
             "rgb_to_gray: expected a multiple of 3 bytes (interleaved RGB), found {}",
             rgb.len()
@@ -177,7 +177,7 @@ pub fn resize_area_into(
             out.len()
         )));
     }
-    if width % out_w == 0 && height % out_h == 0 {
+    if width.is_multiple_of(out_w) && height.is_multiple_of(out_h) {
         let (sx, sy) = (width / out_w, height / out_h);
         let scale = 1.0f32 / (sx * sy) as f32;
         for dy in 0..out_h {

@@ -145,6 +145,9 @@ pub struct PolicyState {
     pub(crate) rng: ChaCha8Rng,
     pub(crate) sampling: Sampling,
     pub(crate) step: u64,
+    /// The model's first pass over the frame the next step's window starts
+    /// with, computed during this step's second pass, keyed by that frame.
+    pub(crate) next_first: Option<(Vec<u8>, mgdt::FirstPass)>,
 }
 
 impl PolicyState {
@@ -161,6 +164,7 @@ impl PolicyState {
             rng: ChaCha8Rng::seed_from_u64(seed),
             sampling,
             step: 0,
+            next_first: None,
         }
     }
 
@@ -169,6 +173,7 @@ impl PolicyState {
     pub fn reset(&mut self, reseed: Option<u64>) {
         self.strategy.reset();
         self.step = 0;
+        self.next_first = None;
         if let Some(seed) = reseed {
             self.rng = ChaCha8Rng::seed_from_u64(seed);
         }

@@ -174,13 +174,37 @@ impl Engine {
             actions.extend(w.actions().iter().map(|&a| i32::from(a)));
             rewards.extend_from_slice(w.rewards());
         }
-        let first_frames: Vec<u8> = observations
-            .chunks_exact(t * fl)
-            .flat_map(|w| w[..fl].iter().copied())
+        // Pass 1: reuse what the previous step computed for this window's
+        // first frame where it can; run the rest in one call.
+        let cached: Vec<Option<mgdt::FirstPass>> = windows
+            .iter()
+            .zip(states.iter_mut())
+            .map(|(w, s)| match s.next_first.take() {
+                Some((frame, fp)) if frame.as_slice() == w.frame(0) => Some(fp),
+                _ => None,
+            })
             .collect();
-        let first = self.model.first_pass(b, &first_frames)?;
-        let return_logits: Vec<Vec<f32>> =
-            first.return_logits.to_vec2().map_err(mgdt::Error::from)?;
+        let missing: Vec<usize> = (0..b).filter(|&i| cached[i].is_none()).collect();
+        let mut fresh = if missing.is_empty() {
+            Vec::new()
+        } else {
+            let frames: Vec<u8> = missing
+                .iter()
+                .flat_map(|&i| windows[i].frame(0).iter().copied())
+                .collect();
+            self.model.first_pass(missing.len(), &frames)?.split()?
+        }
+        .into_iter();
+        let per_window: Vec<mgdt::FirstPass> = cached
+            .into_iter()
+            .map(|c| c.or_else(|| fresh.next()))
+            .collect::<Option<_>>()
+            .ok_or_else(|| Error::Usage("first pass count mismatch".into()))?;
+        let first = mgdt::FirstPass::concat(&per_window.iter().collect::<Vec<_>>())?;
+        let return_logits: Vec<Vec<f32>> = first
+            .return_logits
+            .to_vec2()
+            .map_err(mgdt::Error::from)?;
 
         let mut returns = vec![0i32; b * t];
         let mut targets = Vec::with_capacity(b);
@@ -202,11 +226,19 @@ impl Engine {
             actions: &actions,
             rewards: &rewards,
         };
-        let action_logits: Vec<Vec<f32>> = self
-            .model
-            .second_pass(&inputs, &first)?
-            .to_vec2()
-            .map_err(mgdt::Error::from)?;
+        // Pass 2, fused with the next step's pass 1 over timestep 1's frame
+        // (the next window's timestep 0): the weights stream once per step.
+        let action_logits = if t > 1 {
+            let next_frames: Vec<u8> = windows.iter().flat_map(|w| w.frame(1).iter().copied()).collect();
+            let (logits, next) = self.model.second_pass_and_next_first(&inputs, &first, &next_frames)?;
+            for ((w, s), fp) in windows.iter().zip(states.iter_mut()).zip(next.split()?) {
+                s.next_first = Some((w.frame(1).to_vec(), fp));
+            }
+            logits
+        } else {
+            self.model.second_pass(&inputs, &first)?
+        };
+        let action_logits: Vec<Vec<f32>> = action_logits.to_vec2().map_err(mgdt::Error::from)?;
 
         let mut out = Vec::with_capacity(b);
         for (i, ((target, target_return), logits)) in

@@ -157,3 +157,55 @@ fn policy_passes_match_reference_tiny() {
 fn policy_passes_match_reference_other_shapes() {
     check_policy_passes("tiny-alt");
 }
+
+/// The fused pass (this step's pass 2 + the next step's pass 1) gives the
+/// reference's action logits and, for the next window's timestep-0 frame,
+/// the reference's return logits; split + concat of cached passes changes nothing.
+fn check_fused_pass(name: &str) {
+    for backend in EXACT {
+        let case = load(name, backend);
+        let c = case.model.config().clone();
+        let (b, t, fl) = (case.batch, c.window, c.frame_len());
+        let frames_at = |ts: usize| -> Vec<u8> {
+            case.observations
+                .chunks_exact(t * fl)
+                .flat_map(|w| w[ts * fl..(ts + 1) * fl].to_vec())
+                .collect()
+        };
+        let first = case.model.first_pass(b, &frames_at(0)).unwrap();
+        // Through the per-window cache path: split, then join in reverse and back.
+        let parts = first.split().unwrap();
+        let rev: Vec<&mgdt::FirstPass> = parts.iter().rev().collect();
+        let again = mgdt::FirstPass::concat(&rev).unwrap().split().unwrap();
+        let joined: Vec<&mgdt::FirstPass> = again.iter().rev().collect();
+        let first = mgdt::FirstPass::concat(&joined).unwrap();
+        let (act, next) = case
+            .model
+            .second_pass_and_next_first(&case.inputs(), &first, &frames_at(1))
+            .unwrap();
+        let (a, r) = (c.num_actions, c.num_returns);
+        let want_act = case.expected["action_logits"].f32();
+        let want_last: Vec<f32> = (0..b)
+            .flat_map(|i| want_act[(i * t + t - 1) * a..(i * t + t) * a].to_vec())
+            .collect();
+        let err = max_abs_diff(&flat(&act), &want_last);
+        assert!(err <= TOLERANCE, "{name} {backend:?}: fused action logits error {err}");
+        // The return logits of timestep 1's frame as if it were a window's first frame:
+        // the reference's return logits at timestep 0 depend on that frame alone, so
+        // compare against a separate first pass (itself checked against the reference above).
+        let separate = case.model.first_pass(b, &frames_at(1)).unwrap();
+        let err = max_abs_diff(&flat(&next.return_logits), &flat(&separate.return_logits));
+        assert!(err <= 1e-5, "{name} {backend:?}: fused next first pass differs by {err}");
+        assert_eq!(next.return_logits.dims(), &[b, r]);
+    }
+}
+
+#[test]
+fn fused_pass_matches_reference_tiny() {
+    check_fused_pass("tiny");
+}
+
+#[test]
+fn fused_pass_matches_reference_other_shapes() {
+    check_fused_pass("tiny-alt");
+}

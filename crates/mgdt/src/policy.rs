@@ -38,6 +38,55 @@ pub struct FirstPass {
     pub cache: PrefixCache,
 }
 
+impl FirstPass {
+    /// Number of windows.
+    pub fn batch(&self) -> Result<usize> {
+        Ok(self.return_logits.dim(0)?)
+    }
+
+    /// Splits a batched pass into one pass per window (to cache them per agent).
+    pub fn split(&self) -> Result<Vec<FirstPass>> {
+        (0..self.batch()?)
+            .map(|i| {
+                Ok(FirstPass {
+                    return_logits: self.return_logits.narrow(0, i, 1)?,
+                    cache: PrefixCache {
+                        slots: self.cache.slots.clone(),
+                        kv: self
+                            .cache
+                            .kv
+                            .iter()
+                            .map(|(k, v)| Ok((k.narrow(0, i, 1)?.contiguous()?, v.narrow(0, i, 1)?.contiguous()?)))
+                            .collect::<Result<_>>()?,
+                    },
+                })
+            })
+            .collect()
+    }
+
+    /// Joins per-window passes (of the same model) into one batched pass.
+    pub fn concat(parts: &[&FirstPass]) -> Result<FirstPass> {
+        let first = parts.first().ok_or_else(|| {
+            crate::Error::Config("FirstPass::concat needs at least one pass".into())
+        })?;
+        let logits: Vec<&Tensor> = parts.iter().map(|p| &p.return_logits).collect();
+        let kv = (0..first.cache.kv.len())
+            .map(|l| {
+                let ks: Vec<&Tensor> = parts.iter().map(|p| &p.cache.kv[l].0).collect();
+                let vs: Vec<&Tensor> = parts.iter().map(|p| &p.cache.kv[l].1).collect();
+                Ok((Tensor::cat(&ks, 0)?, Tensor::cat(&vs, 0)?))
+            })
+            .collect::<Result<_>>()?;
+        Ok(FirstPass {
+            return_logits: Tensor::cat(&logits, 0)?,
+            cache: PrefixCache {
+                slots: first.cache.slots.clone(),
+                kv,
+            },
+        })
+    }
+}
+
 /// Token slots of the first pass: the patches of timestep 0.
 pub fn first_pass_slots(c: &Config) -> Vec<usize> {
     (0..c.num_patches()).collect()
@@ -58,20 +107,27 @@ pub fn action_slot(c: &Config) -> usize {
     (c.window - 1) * c.tokens_per_step() + c.num_patches()
 }
 
+/// One independent token sequence of a fused model call: its rows, their
+/// token slots, the cached rows before them, and the row whose output is read.
+struct Segment<'a> {
+    h: Tensor,
+    slots: Vec<usize>,
+    prefix: Option<&'a PrefixCache>,
+    out_row: usize,
+}
+
+/// A segment's output: the final-LayerNorm output of its `out_row`, `[B, 1, d]`,
+/// and each block's keys and values (prefix included).
+type SegmentOutput = (Tensor, Vec<(Tensor, Tensor)>);
+
 impl MultiGameDecisionTransformer {
     /// Pass 1 of a step: the return logits of window timestep 0 from its frame.
     ///
     /// `first_frames` holds timestep 0's frame of each window, `[B, H, W, C]`.
     pub fn first_pass(&self, batch: usize, first_frames: &[u8]) -> Result<FirstPass> {
-        let c = self.config();
-        let slots = first_pass_slots(c);
-        let h = self.embed_slots(batch, first_frames, 0, None, &slots)?;
-        let out_row = slots.len() - 1; // the last patch
-        let (h, kv) = self.run_blocks(h, &slots, None, out_row)?;
-        Ok(FirstPass {
-            return_logits: self.heads().0.forward(&h)?.squeeze(1)?,
-            cache: PrefixCache { slots, kv },
-        })
+        let seg = self.first_pass_segment(batch, first_frames)?;
+        let (h, kv) = self.run_segments(vec![seg])?.remove(0);
+        self.finish_first_pass(h, kv)
     }
 
     /// Pass 2 of a step: the action logits of the window's last timestep, `[B,
@@ -79,6 +135,58 @@ impl MultiGameDecisionTransformer {
     ///
     /// `first` must come from [`Self::first_pass`] over the same windows' first frames.
     pub fn second_pass(&self, x: &Inputs<'_>, first: &FirstPass) -> Result<Tensor> {
+        let seg = self.second_pass_segment(x, first)?;
+        let (h, _) = self.run_segments(vec![seg])?.remove(0);
+        Ok(self.heads().1.forward(&h)?.squeeze(1)?)
+    }
+
+    /// Pass 2 of this step fused with pass 1 of the next: the next window's
+    /// timestep-0 frame is this window's timestep-1 frame, already known, and
+    /// its patch tokens are independent of everything else, so their rows
+    /// ride along in this pass's matmuls and the weights stream from memory
+    /// once per step instead of twice. `next_first_frames` holds timestep 1's
+    /// frame of each window; the numbers equal a separate
+    /// [`Self::first_pass`] over those frames.
+    pub fn second_pass_and_next_first(
+        &self,
+        x: &Inputs<'_>,
+        first: &FirstPass,
+        next_first_frames: &[u8],
+    ) -> Result<(Tensor, FirstPass)> {
+        let segs = vec![
+            self.second_pass_segment(x, first)?,
+            self.first_pass_segment(x.batch, next_first_frames)?,
+        ];
+        let mut out = self.run_segments(segs)?;
+        let (h_next, kv_next) = out.pop().expect("two segments");
+        let (h, _) = out.pop().expect("two segments");
+        Ok((
+            self.heads().1.forward(&h)?.squeeze(1)?,
+            self.finish_first_pass(h_next, kv_next)?,
+        ))
+    }
+
+    fn first_pass_segment(&self, batch: usize, first_frames: &[u8]) -> Result<Segment<'static>> {
+        let slots = first_pass_slots(self.config());
+        Ok(Segment {
+            h: self.embed_slots(batch, first_frames, 0, None, &slots)?,
+            out_row: slots.len() - 1, // the last patch
+            slots,
+            prefix: None,
+        })
+    }
+
+    fn finish_first_pass(&self, h: Tensor, kv: Vec<(Tensor, Tensor)>) -> Result<FirstPass> {
+        Ok(FirstPass {
+            return_logits: self.heads().0.forward(&h)?.squeeze(1)?,
+            cache: PrefixCache {
+                slots: first_pass_slots(self.config()),
+                kv,
+            },
+        })
+    }
+
+    fn second_pass_segment<'a>(&self, x: &Inputs<'_>, first: &'a FirstPass) -> Result<Segment<'a>> {
         self.check_inputs(x)?;
         let c = self.config();
         let slots = second_pass_slots(c);
@@ -91,73 +199,101 @@ impl MultiGameDecisionTransformer {
         } else {
             Vec::new()
         };
-        let h = self.embed_slots(x.batch, &later, 1, Some(x), &slots)?;
-        let (h, _) = self.run_blocks(h, &slots, Some(&first.cache), slots.len() - 1)?;
-        Ok(self.heads().1.forward(&h)?.squeeze(1)?)
+        Ok(Segment {
+            h: self.embed_slots(x.batch, &later, 1, Some(x), &slots)?,
+            out_row: slots.len() - 1,
+            slots,
+            prefix: Some(&first.cache),
+        })
     }
 
-    /// Runs every block over the rows `h` `[B, n, d]` at token `slots`, after
-    /// the cached `prefix` rows; the last block keeps only row `out_row`, whose
-    /// final-LayerNorm output is returned `[B, 1, d]` with each block's keys and
-    /// values (prefix included).
-    fn run_blocks(
-        &self,
-        mut h: Tensor,
-        slots: &[usize],
-        prefix: Option<&PrefixCache>,
-        out_row: usize,
-    ) -> Result<(Tensor, Vec<(Tensor, Tensor)>)> {
+    /// Runs every block over independent segments at once: the weight
+    /// matmuls see all segments' rows together, attention stays within each
+    /// segment (and its cached prefix). The last block keeps only each
+    /// segment's `out_row`.
+    fn run_segments(&self, segs: Vec<Segment<'_>>) -> Result<Vec<SegmentOutput>> {
         let c = self.config();
-        let mut key_slots: Vec<usize> = prefix.map(|p| p.slots.clone()).unwrap_or_default();
-        key_slots.extend_from_slice(slots);
-        let (allowed, fill) = mask_for(c, slots, &key_slots)?;
-        let out_index = Tensor::new(&[out_row as u32], &Device::Cpu)?;
-        let last_allowed = allowed.index_select(&out_index, 0)?;
-        let last_fill = fill.index_select(&out_index, 0)?;
         let scale = (c.key_size as f64).sqrt();
-        let mut kvs = Vec::with_capacity(c.num_layers);
+        let lens: Vec<usize> = segs.iter().map(|s| s.slots.len()).collect();
+        let offsets: Vec<usize> = lens
+            .iter()
+            .scan(0, |acc, &n| {
+                let o = *acc;
+                *acc += n;
+                Some(o)
+            })
+            .collect();
+        let mut masks = Vec::with_capacity(segs.len());
+        for s in &segs {
+            let mut key_slots: Vec<usize> = s.prefix.map(|p| p.slots.clone()).unwrap_or_default();
+            key_slots.extend_from_slice(&s.slots);
+            let (allowed, fill) = mask_for(c, &s.slots, &key_slots)?;
+            let out_index = Tensor::new(&[s.out_row as u32], &Device::Cpu)?;
+            let last = (allowed.index_select(&out_index, 0)?, fill.index_select(&out_index, 0)?);
+            masks.push(((allowed, fill), last));
+        }
+        let hs: Vec<&Tensor> = segs.iter().map(|s| &s.h).collect();
+        let mut h = Tensor::cat(&hs, 1)?;
+        let split = |t: Tensor| -> Result<Tensor> {
+            let (b, n, _) = t.dims3()?;
+            Ok(t.reshape((b, n, c.num_heads, c.key_size))?
+                .transpose(1, 2)?
+                .contiguous()?)
+        };
+        let mut kvs: Vec<Vec<(Tensor, Tensor)>> = vec![Vec::with_capacity(c.num_layers); segs.len()];
         for (i, block) in self.blocks().iter().enumerate() {
             let (ln_1, attn, ln_2, mlp) = block.parts();
             let [query, key, value, linear] = attn.projections();
             let x = ln_1.forward(&h)?;
-            let split = |t: Tensor| -> Result<Tensor> {
-                let (b, n, _) = t.dims3()?;
-                Ok(t.reshape((b, n, c.num_heads, c.key_size))?
-                    .transpose(1, 2)?
-                    .contiguous()?)
-            };
-            let mut k = split(key.forward(&x)?)?;
-            let mut v = split(value.forward(&x)?)?;
-            if let Some(p) = prefix {
-                k = Tensor::cat(&[&p.kv[i].0, &k], 2)?;
-                v = Tensor::cat(&[&p.kv[i].1, &v], 2)?;
-            }
+            let k_all = split(key.forward(&x)?)?;
+            let v_all = split(value.forward(&x)?)?;
             let last = i + 1 == c.num_layers;
-            let (x, h_in, allowed, fill) = if last {
-                (
-                    x.narrow(1, out_row, 1)?,
-                    h.narrow(1, out_row, 1)?,
-                    &last_allowed,
-                    &last_fill,
-                )
+            let (x_q, h_in) = if last {
+                let rows: Vec<u32> = segs
+                    .iter()
+                    .zip(&offsets)
+                    .map(|(s, o)| (o + s.out_row) as u32)
+                    .collect();
+                let rows = Tensor::from_vec(rows, segs.len(), &Device::Cpu)?;
+                (x.index_select(&rows, 1)?, h.index_select(&rows, 1)?)
             } else {
-                (x, h.clone(), &allowed, &fill)
+                (x, h)
             };
-            let q = split(query.forward(&x)?)?;
-            let logits = (q.matmul(&k.t()?.contiguous()?)? / scale)?
-                .broadcast_mul(allowed)?
-                .broadcast_add(fill)?;
-            let w = candle_nn::ops::softmax_last_dim(&logits)?;
-            let (b, n, _) = x.dims3()?;
-            let o = w
-                .matmul(&v)?
-                .transpose(1, 2)?
-                .reshape((b, n, c.attn_size()))?;
+            let q_all = split(query.forward(&x_q)?)?;
+            let mut outs = Vec::with_capacity(segs.len());
+            for (j, s) in segs.iter().enumerate() {
+                let mut k = k_all.narrow(2, offsets[j], lens[j])?;
+                let mut v = v_all.narrow(2, offsets[j], lens[j])?;
+                if let Some(p) = s.prefix {
+                    k = Tensor::cat(&[&p.kv[i].0, &k], 2)?;
+                    v = Tensor::cat(&[&p.kv[i].1, &v], 2)?;
+                }
+                let (q, (allowed, fill)) = if last {
+                    (q_all.narrow(2, j, 1)?, &masks[j].1)
+                } else {
+                    (q_all.narrow(2, offsets[j], lens[j])?, &masks[j].0)
+                };
+                let logits = (q.matmul(&k.t()?.contiguous()?)? / scale)?
+                    .broadcast_mul(allowed)?
+                    .broadcast_add(fill)?;
+                let w = candle_nn::ops::softmax_last_dim(&logits)?;
+                let (b, _, n, _) = q.dims4()?;
+                outs.push(
+                    w.matmul(&v.contiguous()?)?
+                        .transpose(1, 2)?
+                        .reshape((b, n, c.attn_size()))?,
+                );
+                kvs[j].push((k, v));
+            }
+            let o = Tensor::cat(&outs, 1)?;
             let h1 = (h_in + linear.forward(&o)?)?;
             h = (&h1 + mlp.forward(&ln_2.forward(&h1)?)?)?;
-            kvs.push((k, v));
         }
-        Ok((self.final_norm().forward(&h)?, kvs))
+        let h = self.final_norm().forward(&h)?;
+        kvs.into_iter()
+            .enumerate()
+            .map(|(j, kv)| Ok((h.narrow(1, j, 1)?, kv)))
+            .collect()
     }
 }
 

@@ -25,7 +25,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for step in 1..=5 {
         let observations: Vec<Observation> = frames
             .iter()
-            .map(|f| Observation { frame: Frame::Preprocessed(f), reward: 0.0 })
+            .map(|f| Observation {
+                frame: Frame::Preprocessed(f),
+                reward: 0.0,
+            })
             .collect();
         let mut refs: Vec<&mut Agent> = agents.iter_mut().collect();
         let actions = engine.step_batch(&mut refs, &observations)?;

@@ -21,7 +21,12 @@ struct Catch {
 
 impl Catch {
     fn new(seed: u64) -> Self {
-        let mut c = Catch { ball_x: 0, ball_y: 0, paddle_x: W / 2, rng: seed | 1 };
+        let mut c = Catch {
+            ball_x: 0,
+            ball_y: 0,
+            paddle_x: W / 2,
+            rng: seed | 1,
+        };
         c.drop_ball();
         c
     }
@@ -89,7 +94,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         for _ in 0..60 {
             let frame = env.render();
             let action = agent.step(Observation {
-                frame: Frame::Rgb { data: &frame, width: W, height: H },
+                frame: Frame::Rgb {
+                    data: &frame,
+                    width: W,
+                    height: H,
+                },
                 reward,
             })?;
             reward = env.step(action.ale);

@@ -50,14 +50,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     let return_min = engine.config().return_min;
     let spec = StrategySpec::Custom(Arc::new(move || {
-        Box::new(Quantile { quantile: 0.9, return_min }) as Box<dyn TargetReturnStrategy>
+        Box::new(Quantile {
+            quantile: 0.9,
+            return_min,
+        }) as Box<dyn TargetReturnStrategy>
     }));
     let mut agent = EvalAgent::new(engine.clone(), spec, Sampling::default(), 1);
-    let env = EnvConfig { max_steps: 100, ..EnvConfig::default() };
+    let env = EnvConfig {
+        max_steps: 100,
+        ..EnvConfig::default()
+    };
     let mut cfg = RunConfig::new(engine.game("Pong")?, 2, env);
     cfg.batch = 2;
     let results = rollout::run_episodes(&cfg, &mut agent, |r| {
-        println!("Pong episode {}: score {} in {} steps", r.episode_index, r.score, r.steps);
+        println!(
+            "Pong episode {}: score {} in {} steps",
+            r.episode_index, r.score, r.steps
+        );
         Ok(())
     })?;
     let last = &agent.last_decisions()[0];

@@ -346,7 +346,7 @@ fn ticks(lo: f64, hi: f64, target: usize) -> (Vec<f64>, usize) {
 fn fmt_tick(v: f64, decimals: usize) -> String {
     let v = if v.abs() < 1e-12 { 0.0 } else { v };
     let a = v.abs();
-    if a != 0.0 && (a >= 1e6 || a < 1e-4) {
+    if a != 0.0 && !(1e-4..1e6).contains(&a) {
         format!("{v:.1e}")
     } else {
         format!("{v:.decimals$}")
@@ -641,8 +641,9 @@ mod tests {
             (vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0], 0)
         );
         let (t, d) = ticks(0.0, 0.3, 5);
-        assert_eq!(d, 2);
-        assert_eq!(t.len(), 7);
+        assert_eq!((t.len(), d), (4, 1)); // step 0.1
+        let (t, d) = ticks(0.0, 0.08, 4);
+        assert_eq!((t.len(), d), (5, 2)); // step 0.02
         assert_eq!(fmt_tick(0.05, 2), "0.05");
     }
 

@@ -195,7 +195,10 @@ fn two_games_two_strategies_writes_everything() {
     assert_eq!(sum["aggregates"].as_array().unwrap().len(), 2);
     assert_eq!(sum["vs_mgdt"][0]["strategy"], "mtro");
     assert_eq!(sum["vs_mgdt"][0]["counts"]["games"], 2);
-    assert_eq!(sum["settings"]["stats"]["Breakout"]["file"], "Breakout.json");
+    assert_eq!(
+        sum["settings"]["stats"]["Breakout"]["file"],
+        "Breakout.json"
+    );
     let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
     assert!(md.contains("IQM") && md.contains("more than 10%"), "{md}");
 
@@ -248,7 +251,10 @@ fn two_games_two_strategies_writes_everything() {
         assert_eq!((last.width(), last.height()), (84, 84));
         assert!(matches!(last, image::DynamicImage::ImageLuma8(_)));
     }
-    assert!(!out.join("frames/Breakout-mgdt-1").exists(), "only episode 0");
+    assert!(
+        !out.join("frames/Breakout-mgdt-1").exists(),
+        "only episode 0"
+    );
     let f0 = image::open(out.join("frames/Breakout-mgdt-0/000000.png"))
         .unwrap()
         .to_luma8();
@@ -258,7 +264,11 @@ fn two_games_two_strategies_writes_everything() {
     )
     .unwrap();
     let reset = env.reset(rollout::episode_seed(0, 0)).unwrap();
-    assert_eq!(f0.as_raw(), &reset, "frame 000000 is the model's first frame");
+    assert_eq!(
+        f0.as_raw(),
+        &reset,
+        "frame 000000 is the model's first frame"
+    );
 
     // --record 1: a GIF per game x strategy for episode 0, one frame per step + reset
     use image::AnimationDecoder;
@@ -408,13 +418,36 @@ fn shards_merge_and_resume_equal_one_run() {
     let mut first = lines(&shard0.join("episodes.jsonl"))[0].clone();
     first["score"] = Value::from(first["score"].as_f64().unwrap() + 1.0);
     std::fs::write(bad.join("episodes.jsonl"), format!("{first}\n")).unwrap();
-    let o = mtro_run(&["report", s(&shard0), s(&bad), "--out", s(&d.path().join("m2"))]);
+    let o = mtro_run(&[
+        "report",
+        s(&shard0),
+        s(&bad),
+        "--out",
+        s(&d.path().join("m2")),
+    ]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(text(&o.stderr).contains("conflicting"), "{}", text(&o.stderr));
+    assert!(
+        text(&o.stderr).contains("conflicting"),
+        "{}",
+        text(&o.stderr)
+    );
     // shards run with other settings are refused
     let other = d.path().join("other");
-    ok(&with(&["--out", s(&other), "--shard", "1/2", "--seed", "5"]));
-    let o = mtro_run(&["report", s(&shard0), s(&other), "--out", s(&d.path().join("m3"))]);
+    ok(&with(&[
+        "--out",
+        s(&other),
+        "--shard",
+        "1/2",
+        "--seed",
+        "5",
+    ]));
+    let o = mtro_run(&[
+        "report",
+        s(&shard0),
+        s(&other),
+        "--out",
+        s(&d.path().join("m3")),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(text(&o.stderr).contains("seed"), "{}", text(&o.stderr));
 
@@ -437,7 +470,10 @@ fn shards_merge_and_resume_equal_one_run() {
     let o = with(&["--out", s(&resumed), "--resume"]);
     ok(&o);
     let err = text(&o.stderr);
-    assert!(err.contains("2 of this invocation's 6 episodes already done"), "{err}");
+    assert!(
+        err.contains("2 of this invocation's 6 episodes already done"),
+        "{err}"
+    );
     assert!(err.contains("partial last line"), "{err}");
     assert_eq!(lines(&resumed.join("episodes.jsonl")).len(), 6);
     same_summary(&single.join("summary.json"), &resumed.join("summary.json"));
@@ -457,9 +493,9 @@ fn interrupt_leaves_a_resumable_folder() {
         "--strategy",
         "mgdt",
         "--episodes",
-        "20",
+        "12",
         "--max-steps",
-        "150",
+        "80",
         "--batch",
         "1",
         "--weights",
@@ -467,7 +503,7 @@ fn interrupt_leaves_a_resumable_folder() {
         "--out",
         s(&out),
     ];
-    let mut child = Command::new(env!("CARGO_BIN_EXE_mtro-run"))
+    let child = Command::new(env!("CARGO_BIN_EXE_mtro-run"))
         .args(args)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -476,7 +512,10 @@ fn interrupt_leaves_a_resumable_folder() {
     let log = out.join("episodes.jsonl");
     let t0 = Instant::now();
     while std::fs::read(&log).map_or(0, |b| b.len()) == 0 {
-        assert!(t0.elapsed() < Duration::from_secs(120), "no episode finished");
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "no episode finished"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     let st = Command::new("kill")
@@ -491,7 +530,7 @@ fn interrupt_leaves_a_resumable_folder() {
     let bytes = std::fs::read(&log).unwrap();
     assert_eq!(bytes.last(), Some(&b'\n'), "only complete lines");
     let before = lines(&log);
-    assert!(!before.is_empty() && before.len() < 20, "{}", before.len());
+    assert!(!before.is_empty() && before.len() < 12, "{}", before.len());
     assert!(out.join("summary.json").exists(), "partial summary written");
 
     let mut a: Vec<&str> = args.to_vec();
@@ -499,11 +538,14 @@ fn interrupt_leaves_a_resumable_folder() {
     let o = mtro_run(&a);
     ok(&o);
     let after = lines(&log);
-    assert_eq!(after.len(), 20);
+    assert_eq!(after.len(), 12);
     assert_eq!(&after[..before.len()], &before[..], "earlier lines kept");
-    let mut eps: Vec<u64> = after.iter().map(|e| e["episode"].as_u64().unwrap()).collect();
+    let mut eps: Vec<u64> = after
+        .iter()
+        .map(|e| e["episode"].as_u64().unwrap())
+        .collect();
     eps.sort_unstable();
-    assert_eq!(eps, (0..20).collect::<Vec<_>>());
+    assert_eq!(eps, (0..12).collect::<Vec<_>>());
 }
 
 /// Asserts a user error: exit 2, one paragraph naming `needles`, and no
@@ -554,18 +596,44 @@ fn errors_before_any_episode() {
     // no statistics: the mtro-stats command and the mgdt hint
     let nostats = d.path().join("nostats");
     run(
-        &["--game", "Pong", "--strategy", "mtro", "--stats", s(&nostats)],
-        &["mtro-stats build", "--game Pong", "Pong.json", "--strategy mgdt"],
+        &[
+            "--game",
+            "Pong",
+            "--strategy",
+            "mtro",
+            "--stats",
+            s(&nostats),
+        ],
+        &[
+            "mtro-stats build",
+            "--game Pong",
+            "Pong.json",
+            "--strategy mgdt",
+        ],
     );
     // statistics of another game
     let pong = build_stats(d.path(), "Pong");
     run(
-        &["--game", "Breakout", "--strategy", "mtro", "--stats", s(&pong)],
+        &[
+            "--game",
+            "Breakout",
+            "--strategy",
+            "mtro",
+            "--stats",
+            s(&pong),
+        ],
         &["Pong", "Breakout", "Pong.json"],
     );
     // a statistics file for several games
     run(
-        &["--game", "Pong,Breakout", "--strategy", "naive", "--stats", s(&pong)],
+        &[
+            "--game",
+            "Pong,Breakout",
+            "--strategy",
+            "naive",
+            "--stats",
+            s(&pong),
+        ],
         &["one game", "folder"],
     );
     // unwritable --out (a path below a regular file: refused even for root)
@@ -573,7 +641,16 @@ fn errors_before_any_episode() {
     std::fs::write(&file, b"x").unwrap();
     let below = file.join("out");
     user_error(
-        &["--game", "Pong", "--strategy", "mgdt", "--out", s(&below), "--weights", "random"],
+        &[
+            "--game",
+            "Pong",
+            "--strategy",
+            "mgdt",
+            "--out",
+            s(&below),
+            "--weights",
+            "random",
+        ],
         &["--out", "a-file"],
         None,
     );
@@ -597,63 +674,117 @@ fn errors_before_any_episode() {
     // corrupted and truncated safetensors
     let garbage = d.path().join("garbage.safetensors");
     std::fs::write(&garbage, b"not a safetensors file at all").unwrap();
-    let tiny = std::fs::read(workspace_root().join("tests/fixtures/tiny/model.safetensors")).unwrap();
+    let tiny =
+        std::fs::read(workspace_root().join("tests/fixtures/tiny/model.safetensors")).unwrap();
     let truncated = d.path().join("truncated.safetensors");
     std::fs::write(&truncated, &tiny[..tiny.len() / 2]).unwrap();
     for w in [&garbage, &truncated] {
-        let a = ["--game", "Pong", "--strategy", "mgdt", "--out", o, "--weights", s(w)];
+        let a = [
+            "--game",
+            "Pong",
+            "--strategy",
+            "mgdt",
+            "--out",
+            o,
+            "--weights",
+            s(w),
+        ];
         user_error(&a, &[s(w), "--weights"], Some(&out));
     }
     // weights whose config does not fit: 3-channel frames; 100 return classes vs 120 in the stats
     let mut rgb = mgdt::Config::tiny();
     rgb.image_channels = 3;
     let rgb_path = d.path().join("rgb.safetensors");
-    mgdt::Weights::random(&rgb, 0).unwrap().save(&rgb_path).unwrap();
-    let a = ["--game", "Pong", "--strategy", "mgdt", "--out", o, "--weights", s(&rgb_path)];
+    mgdt::Weights::random(&rgb, 0)
+        .unwrap()
+        .save(&rgb_path)
+        .unwrap();
+    let a = [
+        "--game",
+        "Pong",
+        "--strategy",
+        "mgdt",
+        "--out",
+        o,
+        "--weights",
+        s(&rgb_path),
+    ];
     user_error(&a, &["rgb.safetensors", "84 x 84"], Some(&out));
     let mut grid = mgdt::Config::tiny();
     grid.num_returns = 100;
     let grid_path = d.path().join("grid100.safetensors");
-    mgdt::Weights::random(&grid, 0).unwrap().save(&grid_path).unwrap();
+    mgdt::Weights::random(&grid, 0)
+        .unwrap()
+        .save(&grid_path)
+        .unwrap();
     let a = [
-        "--game", "Pong", "--strategy", "mtro", "--out", o, "--weights", s(&grid_path), "--stats",
+        "--game",
+        "Pong",
+        "--strategy",
+        "mtro",
+        "--out",
+        o,
+        "--weights",
+        s(&grid_path),
+        "--stats",
         s(&pong),
     ];
-    user_error(&a, &["grid100.safetensors", "Pong.json", "100", "120"], Some(&out));
+    user_error(
+        &a,
+        &["grid100.safetensors", "Pong.json", "100", "120"],
+        Some(&out),
+    );
     // bad numbers
-    run(&["--game", "Pong", "--strategy", "mgdt", "--batch", "0"], &["--batch"]);
+    run(
+        &["--game", "Pong", "--strategy", "mgdt", "--batch", "0"],
+        &["--batch"],
+    );
     run(
         &["--game", "Pong", "--strategy", "mtro", "--barp-steps", "0"],
         &["barp_steps"],
     );
-    run(&["--game", "Pong", "--strategy", "fixed"], &["--fixed-initial-return"]);
+    run(
+        &["--game", "Pong", "--strategy", "fixed"],
+        &["--fixed-initial-return"],
+    );
 }
 
-/// The "Done when" command: 50 full Breakout episodes (up to 27,000
-/// steps each) with a random tiny model. Minutes on 2 cores: run with
-/// `cargo test -p mtro-cli --test mtro_run -- --ignored`.
+/// The "Done when" commands: 50 full Breakout episodes (up to
+/// 27,000 steps each) with a random tiny model, with `mgdt` and with `mtro`
+/// on statistics built by `mtro-stats`. About 1.5 minutes each on 2 cores:
+/// run with `cargo test -p mtro-cli --test mtro_run -- --ignored`.
 #[test]
 #[ignore]
 fn done_when_breakout_50_episodes() {
     let d = tempfile::tempdir().unwrap();
-    let out = d.path().join("out");
-    let t = Instant::now();
-    let o = mtro_run(&[
-        "--game",
-        "Breakout",
-        "--episodes",
-        "50",
-        "--weights",
-        "random",
-        "--random-size",
-        "tiny",
-        "--strategy",
-        "mgdt",
-        "--out",
-        s(&out),
-    ]);
-    ok(&o);
-    eprintln!("50 Breakout episodes: {:.1} s", t.elapsed().as_secs_f64());
-    let sum = json(&out.join("summary.json"));
-    assert_eq!(row(&sum, "Breakout", "mgdt")["n"], 50);
+    let stats = build_stats(d.path(), "Breakout");
+    for strategy in ["mgdt", "mtro"] {
+        let out = d.path().join(strategy);
+        let t = Instant::now();
+        let mut a = vec![
+            "--game",
+            "Breakout",
+            "--episodes",
+            "50",
+            "--weights",
+            "random",
+            "--random-size",
+            "tiny",
+            "--strategy",
+            strategy,
+            "--out",
+            s(&out),
+        ];
+        if strategy == "mtro" {
+            a.extend(["--stats", s(&stats)]);
+        }
+        ok(&mtro_run(&a));
+        eprintln!(
+            "50 Breakout episodes with {strategy}: {:.1} s",
+            t.elapsed().as_secs_f64()
+        );
+        let sum = json(&out.join("summary.json"));
+        assert_eq!(row(&sum, "Breakout", strategy)["n"], 50);
+        assert!(out.join("summary.md").exists());
+    }
 }

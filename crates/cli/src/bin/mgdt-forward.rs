@@ -1,8 +1,8 @@
 //! `mgdt-forward`: run the model once over windows from a safetensors file, so
 //! a user who converted a checkpoint can compare against their own JAX run.
 //!
-//! IN holds `observations` (u8 [B,T,H,W,C]), `returns` (i32 [B,T]), `actions`
-//! (i32 [B,T]), `rewards` (f32 [B,T]); OUT receives `return_logits`,
+//! IN holds `observations` (u8 `[B,T,H,W,C]`), `returns` (i32 `[B,T]`), `actions`
+//! (i32 `[B,T]`), `rewards` (f32 `[B,T]`); OUT receives `return_logits`,
 //! `action_logits` and (with a reward head) `reward_logits`, all f32.
 
 use std::path::PathBuf;
@@ -19,7 +19,7 @@ struct Args {
     /// Converted weights (safetensors written by tools/convert_checkpoint.py).
     #[arg(long)]
     weights: PathBuf,
-    /// Inputs: observations u8 [B,T,84,84,1], returns i32 [B,T], actions i32 [B,T], rewards f32 [B,T].
+    /// Inputs: observations u8 `[B,T,84,84,1]`, returns i32 `[B,T]`, actions i32 `[B,T]`, rewards f32 `[B,T]`.
     #[arg(long)]
     inputs: PathBuf,
     /// Where to write return_logits, action_logits, reward_logits (f32).

@@ -17,9 +17,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use clap::Parser;
+use mtro_cli::exit_on_error;
 use mtro_cli::run::args::{Cli, Command};
 use mtro_cli::run::exec::{self, Outcome, INTERRUPTED_EXIT};
-use mtro_cli::exit_on_error;
 
 fn main() {
     let cli = Cli::parse();

@@ -192,7 +192,7 @@ fn show(s: &OfflineStats) -> String {
     );
     let max = s.n.iter().copied().max().unwrap_or(0).max(1);
     let pe = s.p_expert_given_return();
-    for k in 0..grid.num_returns {
+    for (k, p) in pe.iter().enumerate() {
         if s.n[k] == 0 {
             continue;
         }
@@ -203,7 +203,7 @@ fn show(s: &OfflineStats) -> String {
             grid.return_of_class(k),
             s.n[k],
             s.n_expert[k],
-            pe[k].unwrap_or(0.0)
+            p.unwrap_or(0.0)
         );
     }
     if s.episodes == 0 {

@@ -135,10 +135,10 @@ pub struct RunArgs {
     /// Model precision.
     #[arg(long, value_enum, default_value_t = Precision::F32)]
     pub precision: Precision,
-    /// Offline statistics (`mtro-stats build`): one game's JSON file, or a folder of <Game>.json files.
+    /// Offline statistics (`mtro-stats build`): one game's JSON file, or a folder of GAME.json files (e.g. stats/Breakout.json).
     #[arg(long, default_value = "stats", value_name = "FILE|DIR")]
     pub stats: PathBuf,
-    /// Output folder (default: runs/<games>-<strategies>-seed<seed>[-shard<I>of<N>]).
+    /// Output folder (default: runs/GAMES-STRATEGIES-seedSEED, plus -shardIofN with --shard).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// Continue the run in --out: skip the episodes already in its episodes.jsonl.
@@ -153,7 +153,7 @@ pub struct RunArgs {
     /// Record GIFs (with the score drawn) of episodes 0..N of each game and strategy into DIR/videos.
     #[arg(long, default_value_t = 0, value_name = "N")]
     pub record: u64,
-    /// Dump the exact 84x84 model frames of episodes 0..N as PNG into DIR/frames/<game>-<strategy>-<episode>/<step>.png.
+    /// Dump the exact 84x84 model frames of episodes 0..N as PNG into DIR/frames/GAME-STRATEGY-EPISODE/STEP.png.
     #[arg(long, default_value_t = 0, value_name = "N")]
     pub dump_frames: u64,
     /// Draw PNG charts into DIR/plots: scores per episode, HNS bars, target-return distributions.
@@ -189,7 +189,7 @@ pub struct RunArgs {
     /// Skip the JPEG round trip of the model frames (the reference: on).
     #[arg(long)]
     pub no_jpeg: bool,
-    /// Folder of ROM files (<rom>.bin); default: MTRO_ROM_DIR, then the installed ale_py.
+    /// Folder of ROM files (ROM.bin, e.g. breakout.bin); default: MTRO_ROM_DIR, then the installed ale_py.
     #[arg(long, value_name = "DIR")]
     pub rom_dir: Option<PathBuf>,
 }

@@ -115,10 +115,7 @@ pub fn read_log(path: &Path) -> Result<LoadedLog> {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(LoadedLog::default()),
         Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
     };
-    let complete_len = bytes
-        .iter()
-        .rposition(|&b| b == b'\n')
-        .map_or(0, |i| i + 1);
+    let complete_len = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
     let mut records = Vec::new();
     for (i, line) in bytes[..complete_len].split(|&b| b == b'\n').enumerate() {
         if line.iter().all(u8::is_ascii_whitespace) {
@@ -144,10 +141,12 @@ pub fn read_log(path: &Path) -> Result<LoadedLog> {
 
 /// Cuts a trailing partial line off `path` (so appending starts on a fresh line).
 pub fn truncate_to(path: &Path, len: u64) -> Result<()> {
-    let f = OpenOptions::new()
-        .write(true)
-        .open(path)
-        .with_context(|| format!("cannot open {} to cut its partial last line", path.display()))?;
+    let f = OpenOptions::new().write(true).open(path).with_context(|| {
+        format!(
+            "cannot open {} to cut its partial last line",
+            path.display()
+        )
+    })?;
     f.set_len(len)
         .and_then(|_| f.sync_all())
         .with_context(|| format!("cannot cut the partial last line of {}", path.display()))

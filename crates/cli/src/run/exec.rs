@@ -95,6 +95,7 @@ impl Progress {
             .progress_chars("=> ");
             b.set_style(style);
             b.set_prefix(label.clone());
+            b.set_message("starting");
             b
         });
         let now = Instant::now();
@@ -287,7 +288,12 @@ impl rollout::Agent for RunAgent {
 }
 
 /// The default output folder: `runs/<games>-<strategies>-seed<seed>[-shard<I>of<N>]`.
-pub fn default_out(games: &str, strategies: &[StrategyKind], seed: u64, shard: Option<Shard>) -> PathBuf {
+pub fn default_out(
+    games: &str,
+    strategies: &[StrategyKind],
+    seed: u64,
+    shard: Option<Shard>,
+) -> PathBuf {
     let clean = |s: &str| -> String {
         s.chars()
             .map(|c| {
@@ -434,8 +440,12 @@ fn load_stats(
             missing.push((g.name, p));
             continue;
         }
-        let s = OfflineStats::load(&p)
-            .with_context(|| format!("--stats {}: cannot read the offline statistics", p.display()))?;
+        let s = OfflineStats::load(&p).with_context(|| {
+            format!(
+                "--stats {}: cannot read the offline statistics",
+                p.display()
+            )
+        })?;
         if !s.game.eq_ignore_ascii_case(g.name) {
             bail!(
                 "--stats {}: this file holds the offline statistics of {}, but it was taken for \
@@ -690,7 +700,13 @@ pub fn run(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<Outcome> {
     let done: HashSet<ItemKey> = existing.records.iter().map(EpisodeRecord::key).collect();
     let todo: Vec<WorkItem> = mine
         .iter()
-        .filter(|w| !done.contains(&(w.game.name.to_string(), w.strategy.name().to_string(), w.episode)))
+        .filter(|w| {
+            !done.contains(&(
+                w.game.name.to_string(),
+                w.strategy.name().to_string(),
+                w.episode,
+            ))
+        })
         .copied()
         .collect();
     if args.resume {
@@ -1022,7 +1038,10 @@ pub fn report(dirs: &[PathBuf], out: &Path, plot: bool) -> Result<()> {
             "inputs": dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>(),
         }),
     };
-    write_atomic(&out.join(RUN_FILE), serde_json::to_string_pretty(&rf)?.as_bytes())?;
+    write_atomic(
+        &out.join(RUN_FILE),
+        serde_json::to_string_pretty(&rf)?.as_bytes(),
+    )?;
     let s = summary::build(&records, &settings);
     write_summary(out, &s)?;
     if plot {
@@ -1039,7 +1058,10 @@ pub fn report(dirs: &[PathBuf], out: &Path, plot: bool) -> Result<()> {
         out.join("summary.md").display()
     );
     if settings.random_weights() {
-        eprintln!("mtro-run report: WARNING: {}", summary::RANDOM_WEIGHTS_WARNING);
+        eprintln!(
+            "mtro-run report: WARNING: {}",
+            summary::RANDOM_WEIGHTS_WARNING
+        );
     }
     Ok(())
 }

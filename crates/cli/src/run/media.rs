@@ -41,8 +41,7 @@ pub fn move_frames(from: &Path, to: &Path) -> Result<()> {
         std::fs::create_dir_all(p).with_context(|| format!("cannot create {}", p.display()))?;
     }
     if to.exists() {
-        std::fs::remove_dir_all(to)
-            .with_context(|| format!("cannot replace {}", to.display()))?;
+        std::fs::remove_dir_all(to).with_context(|| format!("cannot replace {}", to.display()))?;
     }
     std::fs::rename(from, to)
         .with_context(|| format!("cannot move {} to {}", from.display(), to.display()))
@@ -75,8 +74,8 @@ fn draw_text(img: &mut RgbaImage, s: &str, x: u32, y: u32, c: Rgba<u8>) {
 /// `from` when done. The frame count must be `rewards.len() + 1`.
 pub fn gif_with_score(from: &Path, to: &Path, rewards: &[f32]) -> Result<()> {
     let ctx = || format!("cannot draw the score into {}", from.display());
-    let dec = GifDecoder::new(BufReader::new(File::open(from).with_context(ctx)?))
-        .with_context(ctx)?;
+    let dec =
+        GifDecoder::new(BufReader::new(File::open(from).with_context(ctx)?)).with_context(ctx)?;
     if let Some(p) = to.parent() {
         std::fs::create_dir_all(p).with_context(|| format!("cannot create {}", p.display()))?;
     }
@@ -161,6 +160,7 @@ mod tests {
         let expected = |t: &str| -> Vec<u8> {
             let mut img = RgbaImage::from_pixel(160, 20 + SCORE_BAND, Rgba([0, 0, 0, 255]));
             draw_text(&mut img, t, 2, 22, Rgba([255, 255, 255, 255]));
+            let img = &img;
             (20..20 + SCORE_BAND)
                 .flat_map(|y| (0..160).map(move |x| img.get_pixel(x, y).0[0]))
                 .collect()

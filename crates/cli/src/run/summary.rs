@@ -188,13 +188,20 @@ fn counts(changes: &[Change]) -> ChangeCounts {
 pub fn build(records: &[EpisodeRecord], settings: &RunSettings) -> Summary {
     let mut sorted: Vec<&EpisodeRecord> = records.iter().collect();
     sorted.sort_by(|a, b| {
-        (game_rank(&a.game), &a.game, strategy_rank(&a.strategy), &a.strategy, a.episode).cmp(&(
-            game_rank(&b.game),
-            &b.game,
-            strategy_rank(&b.strategy),
-            &b.strategy,
-            b.episode,
-        ))
+        (
+            game_rank(&a.game),
+            &a.game,
+            strategy_rank(&a.strategy),
+            &a.strategy,
+            a.episode,
+        )
+            .cmp(&(
+                game_rank(&b.game),
+                &b.game,
+                strategy_rank(&b.strategy),
+                &b.strategy,
+                b.episode,
+            ))
     });
     // (game, strategy) groups in sorted order
     let mut groups: Vec<((String, String), Vec<&EpisodeRecord>)> = Vec::new();
@@ -212,7 +219,10 @@ pub fn build(records: &[EpisodeRecord], settings: &RunSettings) -> Summary {
             continue;
         };
         let g = games::lookup(game).ok();
-        let (random, human) = (g.and_then(|g| g.random_score), g.and_then(|g| g.human_score));
+        let (random, human) = (
+            g.and_then(|g| g.random_score),
+            g.and_then(|g| g.human_score),
+        );
         let p = paper::score(game, strategy);
         if scores::hns(0.0, random, human).is_some() {
             episode_hns
@@ -261,9 +271,7 @@ pub fn build(records: &[EpisodeRecord], settings: &RunSettings) -> Summary {
                 .collect(),
             iqm_hns_episodes: episode_hns.get(s).and_then(|v| scores::iqm(v)),
             iqm_hns_game_means: scores::iqm(&means),
-            paper_iqm: (names == p39)
-                .then(|| paper::published_iqm(s))
-                .flatten(),
+            paper_iqm: (names == p39).then(|| paper::published_iqm(s)).flatten(),
             paper_iqm_of_means: (paper_means.len() >= 2)
                 .then(|| scores::iqm(&paper_means))
                 .flatten(),
@@ -398,7 +406,8 @@ impl Summary {
                     || "-".to_string(),
                     |p| format!("{} ± {}", num(p.mean), num(p.std))
                 ),
-                r.paper.map_or_else(|| "-".to_string(), |_| opt3(r.paper_hns)),
+                r.paper
+                    .map_or_else(|| "-".to_string(), |_| opt3(r.paper_hns)),
             );
         }
         let _ = writeln!(
@@ -435,7 +444,8 @@ impl Summary {
                     a.games,
                     opt3(a.iqm_hns_episodes),
                     opt3(a.iqm_hns_game_means),
-                    a.paper_iqm.map_or_else(|| "-".into(), |v| format!("{v:.2}")),
+                    a.paper_iqm
+                        .map_or_else(|| "-".into(), |v| format!("{v:.2}")),
                     a.paper_iqm_of_means
                         .map_or_else(|| "-".into(), |v| format!("{v:.3}")),
                 );

@@ -86,8 +86,11 @@ impl RandomSize {
 /// Numeric precision of the model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Precision {
-    /// float32 everywhere (the reference's numbers).
+    /// float32 everywhere (exact mode: the reference's numbers).
     F32,
+    /// Fast mode: bf16 weights and activations with f32 accumulation (AMX
+    /// where the CPU has it); its measured accuracy cost is in the README.
+    Bf16,
 }
 
 impl Precision {
@@ -95,7 +98,17 @@ impl Precision {
     pub fn name(self) -> &'static str {
         match self {
             Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
         }
+    }
+
+    /// The model backend for this precision, with `threads` matmul threads (0: all cores).
+    pub fn backend(self, threads: usize) -> mgdt::MatmulBackend {
+        let precision = match self {
+            Precision::F32 => mgdt::Precision::F32,
+            Precision::Bf16 => mgdt::Precision::Bf16,
+        };
+        mgdt::MatmulBackend::Packed { precision, threads }
     }
 }
 
@@ -120,7 +133,7 @@ pub struct RunArgs {
     /// Episodes in flight (one model call per step for all of them).
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
-    /// Threads stepping the emulators, and the model's matrix threads (sets RAYON_NUM_THREADS); default: all cores.
+    /// Threads stepping the emulators, and the model's matrix threads (its kernel pool; candle's attention products via RAYON_NUM_THREADS); default: all cores.
     #[arg(long)]
     pub threads: Option<usize>,
     /// Converted weights (safetensors), or `random` for a randomly initialised model whose scores mean nothing.

@@ -359,12 +359,17 @@ fn missing_weights(path: &Path) -> anyhow::Error {
 fn load_engine(args: &RunArgs) -> Result<(Engine, WeightsId)> {
     if args.weights == "random" {
         let config = args.random_size.config();
-        let engine = Engine::random(&config, args.random_seed).with_context(|| {
-            format!(
-                "--weights random --random-size {}: cannot build the model",
-                args.random_size.name()
-            )
-        })?;
+        let weights = mgdt::Weights::random(&config, args.random_seed);
+        let backend = args.precision.backend(args.threads.unwrap_or(0));
+        let engine = weights
+            .map_err(mtro_engine::Error::from)
+            .and_then(|w| Engine::with_backend(&w, backend))
+            .with_context(|| {
+                format!(
+                    "--weights random --random-size {}: cannot build the model",
+                    args.random_size.name()
+                )
+            })?;
         return Ok((
             engine,
             WeightsId {
@@ -388,12 +393,13 @@ fn load_engine(args: &RunArgs) -> Result<(Engine, WeightsId)> {
             path.display()
         )
     })?;
-    let engine = Engine::from_weights(&w).with_context(|| {
-        format!(
-            "--weights {}: the model's configuration does not fit the evaluation",
-            path.display()
-        )
-    })?;
+    let engine = Engine::with_backend(&w, args.precision.backend(args.threads.unwrap_or(0)))
+        .with_context(|| {
+            format!(
+                "--weights {}: the model's configuration does not fit the evaluation",
+                path.display()
+            )
+        })?;
     let bytes = std::fs::metadata(&path).map(|m| m.len()).ok();
     Ok((
         engine,

@@ -201,10 +201,8 @@ impl Engine {
             .collect::<Option<_>>()
             .ok_or_else(|| Error::Usage("first pass count mismatch".into()))?;
         let first = mgdt::FirstPass::concat(&per_window.iter().collect::<Vec<_>>())?;
-        let return_logits: Vec<Vec<f32>> = first
-            .return_logits
-            .to_vec2()
-            .map_err(mgdt::Error::from)?;
+        let return_logits: Vec<Vec<f32>> =
+            first.return_logits.to_vec2().map_err(mgdt::Error::from)?;
 
         let mut returns = vec![0i32; b * t];
         let mut targets = Vec::with_capacity(b);
@@ -229,8 +227,13 @@ impl Engine {
         // Pass 2, fused with the next step's pass 1 over timestep 1's frame
         // (the next window's timestep 0): the weights stream once per step.
         let action_logits = if t > 1 {
-            let next_frames: Vec<u8> = windows.iter().flat_map(|w| w.frame(1).iter().copied()).collect();
-            let (logits, next) = self.model.second_pass_and_next_first(&inputs, &first, &next_frames)?;
+            let next_frames: Vec<u8> = windows
+                .iter()
+                .flat_map(|w| w.frame(1).iter().copied())
+                .collect();
+            let (logits, next) =
+                self.model
+                    .second_pass_and_next_first(&inputs, &first, &next_frames)?;
             for ((w, s), fp) in windows.iter().zip(states.iter_mut()).zip(next.split()?) {
                 s.next_first = Some((w.frame(1).to_vec(), fp));
             }

@@ -185,14 +185,24 @@ fn return_logits_reused_from_the_previous_step_are_the_window_first_frames() {
     // this window's second); the decision must still read the return logits of
     // exactly the window's own first frame.
     let e = engine();
-    let mut agent = e.agent(AgentSpec::new("Breakout", StrategySpec::named("mgdt")).with_seed(5)).unwrap();
+    let mut agent = e
+        .agent(AgentSpec::new("Breakout", StrategySpec::named("mgdt")).with_seed(5))
+        .unwrap();
     for step in 0..7 {
         let f = frame(40 + step);
         agent.step(obs(&f, 0.0)).unwrap();
         let d = agent.last_decision().unwrap();
         let fresh = e.model().first_pass(1, agent.window().frame(0)).unwrap();
-        let want: Vec<f32> = fresh.return_logits.flatten_all().unwrap().to_vec1().unwrap();
+        let want: Vec<f32> = fresh
+            .return_logits
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         let err = common::max_abs_diff(&d.return_logits, &want);
-        assert!(err <= 1e-5, "step {step}: reused return logits differ by {err}");
+        assert!(
+            err <= 1e-5,
+            "step {step}: reused return logits differ by {err}"
+        );
     }
 }

@@ -189,13 +189,19 @@ fn check_fused_pass(name: &str) {
             .flat_map(|i| want_act[(i * t + t - 1) * a..(i * t + t) * a].to_vec())
             .collect();
         let err = max_abs_diff(&flat(&act), &want_last);
-        assert!(err <= TOLERANCE, "{name} {backend:?}: fused action logits error {err}");
+        assert!(
+            err <= TOLERANCE,
+            "{name} {backend:?}: fused action logits error {err}"
+        );
         // The return logits of timestep 1's frame as if it were a window's first frame:
         // the reference's return logits at timestep 0 depend on that frame alone, so
         // compare against a separate first pass (itself checked against the reference above).
         let separate = case.model.first_pass(b, &frames_at(1)).unwrap();
         let err = max_abs_diff(&flat(&next.return_logits), &flat(&separate.return_logits));
-        assert!(err <= 1e-5, "{name} {backend:?}: fused next first pass differs by {err}");
+        assert!(
+            err <= 1e-5,
+            "{name} {backend:?}: fused next first pass differs by {err}"
+        );
         assert_eq!(next.return_logits.dims(), &[b, r]);
     }
 }

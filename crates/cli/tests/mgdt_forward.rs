@@ -9,7 +9,9 @@ use mtro_cli::tensors::{read_tensors, write_tensors, NamedTensor, TensorData};
 const TOLERANCE: f32 = 1e-4;
 
 fn fixture(p: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures").join(p)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/fixtures")
+        .join(p)
 }
 
 fn run(weights: &Path, inputs: &Path, output: &Path) -> std::process::Output {
@@ -88,7 +90,9 @@ fn bad_inputs_exit_2_with_a_clear_message() {
 
     let p = edited_inputs(d, |t| {
         let r = t.iter_mut().find(|x| x.name == "returns").unwrap();
-        let TensorData::I32(v) = &r.data else { unreachable!() };
+        let TensorData::I32(v) = &r.data else {
+            unreachable!()
+        };
         r.data = TensorData::F32(v.iter().map(|&x| x as f32).collect());
     });
     expect_user_error(run(&weights, &p, &out), &["returns", "I32", "F32"]);
@@ -107,7 +111,10 @@ fn bad_inputs_exit_2_with_a_clear_message() {
             };
         }
     });
-    expect_user_error(run(&weights, &p, &out), &["observations", "window", "[11, 3, 84, 84, 1]"]);
+    expect_user_error(
+        run(&weights, &p, &out),
+        &["observations", "window", "[11, 3, 84, 84, 1]"],
+    );
 
     let p = edited_inputs(d, |t| {
         let a = t.iter_mut().find(|x| x.name == "actions").unwrap();
@@ -118,9 +125,15 @@ fn bad_inputs_exit_2_with_a_clear_message() {
     expect_user_error(run(&weights, &p, &out), &["actions", "18"]);
 
     let good = fixture("tiny/cases.safetensors");
-    expect_user_error(run(&d.join("none.safetensors"), &good, &out), &["--weights", "none.safetensors"]);
+    expect_user_error(
+        run(&d.join("none.safetensors"), &good, &out),
+        &["--weights", "none.safetensors"],
+    );
     std::fs::write(d.join("junk.safetensors"), b"junk").unwrap();
-    expect_user_error(run(&weights, &d.join("junk.safetensors"), &out), &["--inputs", "junk.safetensors"]);
+    expect_user_error(
+        run(&weights, &d.join("junk.safetensors"), &out),
+        &["--inputs", "junk.safetensors"],
+    );
     expect_user_error(
         run(&weights, &good, &d.join("no/such/dir/out.safetensors")),
         &["--output", "out.safetensors"],

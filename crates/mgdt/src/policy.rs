@@ -56,7 +56,12 @@ impl FirstPass {
                             .cache
                             .kv
                             .iter()
-                            .map(|(k, v)| Ok((k.narrow(0, i, 1)?.contiguous()?, v.narrow(0, i, 1)?.contiguous()?)))
+                            .map(|(k, v)| {
+                                Ok((
+                                    k.narrow(0, i, 1)?.contiguous()?,
+                                    v.narrow(0, i, 1)?.contiguous()?,
+                                ))
+                            })
                             .collect::<Result<_>>()?,
                     },
                 })
@@ -229,7 +234,10 @@ impl MultiGameDecisionTransformer {
             key_slots.extend_from_slice(&s.slots);
             let (allowed, fill) = mask_for(c, &s.slots, &key_slots)?;
             let out_index = Tensor::new(&[s.out_row as u32], &Device::Cpu)?;
-            let last = (allowed.index_select(&out_index, 0)?, fill.index_select(&out_index, 0)?);
+            let last = (
+                allowed.index_select(&out_index, 0)?,
+                fill.index_select(&out_index, 0)?,
+            );
             masks.push(((allowed, fill), last));
         }
         let hs: Vec<&Tensor> = segs.iter().map(|s| &s.h).collect();
@@ -240,7 +248,8 @@ impl MultiGameDecisionTransformer {
                 .transpose(1, 2)?
                 .contiguous()?)
         };
-        let mut kvs: Vec<Vec<(Tensor, Tensor)>> = vec![Vec::with_capacity(c.num_layers); segs.len()];
+        let mut kvs: Vec<Vec<(Tensor, Tensor)>> =
+            vec![Vec::with_capacity(c.num_layers); segs.len()];
         for (i, block) in self.blocks().iter().enumerate() {
             let (ln_1, attn, ln_2, mlp) = block.parts();
             let [query, key, value, linear] = attn.projections();
@@ -278,11 +287,11 @@ impl MultiGameDecisionTransformer {
                     .broadcast_add(fill)?;
                 let w = candle_nn::ops::softmax_last_dim(&logits)?;
                 let (b, _, n, _) = q.dims4()?;
-                outs.push(
-                    w.matmul(&v.contiguous()?)?
-                        .transpose(1, 2)?
-                        .reshape((b, n, c.attn_size()))?,
-                );
+                outs.push(w.matmul(&v.contiguous()?)?.transpose(1, 2)?.reshape((
+                    b,
+                    n,
+                    c.attn_size(),
+                ))?);
                 kvs[j].push((k, v));
             }
             let o = Tensor::cat(&outs, 1)?;

@@ -5,6 +5,16 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# --bench: also the benchmark baseline's packages (JAX for the CPU, used by
+# tools/bench_reference.py and tools/bench.sh); the default setup has no JAX.
+BENCH=0
+for arg in "$@"; do
+    case "$arg" in
+        --bench) BENCH=1 ;;
+        *) echo "setup.sh: error: unknown option $arg (expected --bench or nothing)" >&2; exit 2 ;;
+    esac
+done
+
 SUDO=""
 if [ "$(id -u)" != 0 ]; then SUDO="sudo"; fi
 
@@ -18,5 +28,8 @@ $SUDO apt-get install -y -qq --no-install-recommends nasm >/dev/null
 
 # --- Python packages --------------------------------------------------------
 python3 -m pip install -q --disable-pip-version-check -r tools/requirements.txt
+if [ "$BENCH" = 1 ]; then
+    python3 -m pip install -q --disable-pip-version-check -r tools/requirements-bench.txt
+fi
 
 echo "setup: done (ROMs: $(python3 -c 'import ale_py, os; print(os.path.join(os.path.dirname(ale_py.__file__), "roms"))'))"

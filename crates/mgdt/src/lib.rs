@@ -22,6 +22,7 @@
 //! # Ok::<(), mgdt::Error>(())
 //! ```
 
+pub mod activation;
 pub mod config;
 pub mod error;
 pub mod model;

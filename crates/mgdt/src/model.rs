@@ -87,25 +87,32 @@ impl Linear {
 
     /// Applies the layer over the last axis of `x` (any leading shape).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(p) = &self.packed {
+            let (dims, v) = self.forward_packed(x, p)?;
+            return Ok(Tensor::from_vec(v, dims, &Device::Cpu)?);
+        }
         let dims = x.dims().to_vec();
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let inner = dims[dims.len() - 1];
-        let n = self.w.dim(1)?;
-        let y = match &self.packed {
-            None => x
-                .reshape((rows, inner))?
-                .matmul(&self.w)?
-                .broadcast_add(&self.b)?,
-            Some(p) => {
-                let xs: Vec<f32> = x.flatten_all()?.to_vec1()?;
-                let mut out = vec![0f32; rows * n];
-                p.linear.forward(&xs, rows, &mut out, &p.pool);
-                Tensor::from_vec(out, (rows, n), &Device::Cpu)?
-            }
-        };
+        let y = x
+            .reshape((rows, inner))?
+            .matmul(&self.w)?
+            .broadcast_add(&self.b)?;
         let mut out = dims;
-        *out.last_mut().expect("non-empty dims") = n;
+        *out.last_mut().expect("non-empty dims") = self.w.dim(1)?;
         Ok(y.reshape(out)?)
+    }
+
+    /// The packed kernel's output as a plain vector, with its shape.
+    fn forward_packed(&self, x: &Tensor, p: &Packed) -> Result<(Vec<usize>, Vec<f32>)> {
+        let mut dims = x.dims().to_vec();
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let n = p.linear.n();
+        let xs: Vec<f32> = x.flatten_all()?.to_vec1()?;
+        let mut out = vec![0f32; rows * n];
+        p.linear.forward(&xs, rows, &mut out, &p.pool);
+        *dims.last_mut().expect("non-empty dims") = n;
+        Ok((dims, out))
     }
 
     /// The weight matrix `[in, out]`.
@@ -234,8 +241,16 @@ impl Mlp {
 
     /// Applies the MLP over the last axis.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        // candle's `gelu` is the tanh approximation the reference uses.
-        self.linear_1.forward(&self.linear.forward(x)?.gelu()?)
+        let hidden = match &self.linear.packed {
+            // candle's `gelu` is the tanh approximation the reference uses.
+            None => self.linear.forward(x)?.gelu()?,
+            Some(p) => {
+                let (dims, mut v) = self.linear.forward_packed(x, p)?;
+                crate::activation::gelu_tanh_inplace(&mut v, p.pool.threads());
+                Tensor::from_vec(v, dims, &Device::Cpu)?
+            }
+        };
+        self.linear_1.forward(&hidden)
     }
 
     /// The two layers.

@@ -54,7 +54,11 @@ impl RandomSize {
 
 /// Times full MGDT agent steps (Engine::decide) per batch size and matmul mode.
 #[derive(Parser, Debug)]
-#[command(name = "mgdt-bench", version, about)]
+#[command(
+    name = "mgdt-bench",
+    version,
+    about = "Per-step latency of the full MGDT agent step (Engine::decide) per batch size and matmul mode"
+)]
 #[command(group(ArgGroup::new("source").required(true).args(["weights", "save_random"])))]
 struct Args {
     /// Weights to time: a safetensors file (tools/convert_checkpoint.py or

@@ -395,8 +395,6 @@ pub struct MultiGameDecisionTransformer {
     allowed: Tensor,
     /// `[N, N]`, MASK_VALUE where `allowed` is 0, else 0.
     masked_fill: Tensor,
-    /// `[N, 1]`, 0 for the return tokens that single_return_token drops.
-    keep: Tensor,
     backend: MatmulBackend,
 }
 
@@ -452,7 +450,6 @@ impl MultiGameDecisionTransformer {
             .map(|i| Block::load(weights, i, &c))
             .collect::<Result<Vec<_>>>()?;
         let n = c.num_tokens();
-        let keep_v = token_keep(&c);
         let allowed_v = attention_allowed(&c);
         let allowed = Tensor::from_vec(
             allowed_v.iter().map(|&a| f32::from(u8::from(a))).collect(),
@@ -465,11 +462,6 @@ impl MultiGameDecisionTransformer {
                 .map(|&a| if a { 0.0 } else { MASK_VALUE as f32 })
                 .collect(),
             (n, n),
-            &Device::Cpu,
-        )?;
-        let keep = Tensor::from_vec(
-            keep_v.iter().map(|&k| f32::from(u8::from(k))).collect(),
-            (n, 1),
             &Device::Cpu,
         )?;
         Ok(Self {
@@ -485,7 +477,6 @@ impl MultiGameDecisionTransformer {
             },
             allowed,
             masked_fill,
-            keep,
             backend: MatmulBackend::Candle,
             config: c,
         })
@@ -558,53 +549,8 @@ impl MultiGameDecisionTransformer {
     /// added, dropped return tokens zeroed).
     pub fn embed(&self, x: &Inputs<'_>) -> Result<Tensor> {
         self.check_inputs(x)?;
-        let c = &self.config;
-        let (b, t, d, p) = (x.batch, c.window, c.d_model, c.num_patches());
-        let patches = Tensor::from_vec(
-            extract_patches(c, x.observations),
-            (b * t * p, c.patch_size * c.patch_size * c.image_channels),
-            &Device::Cpu,
-        )?;
-        let patch_emb = self
-            .embed
-            .image_emb
-            .forward(&patches)?
-            .reshape((b * t, p, d))?
-            .broadcast_add(&self.embed.image_pos_enc)?;
-        let ids = |v: Vec<u32>| Tensor::from_vec(v, b * t, &Device::Cpu);
-        let ret_ids = ids(x
-            .returns
-            .iter()
-            .map(|&r| c.return_token(r) as u32)
-            .collect())?;
-        let act_ids = ids(x.actions.iter().map(|&a| a as u32).collect())?;
-        let mut parts = vec![
-            patch_emb,
-            self.embed
-                .ret_embed
-                .index_select(&ret_ids, 0)?
-                .reshape((b * t, 1, d))?,
-            self.embed
-                .act_embed
-                .index_select(&act_ids, 0)?
-                .reshape((b * t, 1, d))?,
-        ];
-        if let Some(rew_embed) = &self.embed.rew_embed {
-            let rew_ids = ids(x
-                .rewards
-                .iter()
-                .map(|&r| Config::reward_token(r) as u32)
-                .collect())?;
-            parts.push(
-                rew_embed
-                    .index_select(&rew_ids, 0)?
-                    .reshape((b * t, 1, d))?,
-            );
-        }
-        let tokens = Tensor::cat(&parts, 1)?
-            .reshape((b, c.num_tokens(), d))?
-            .broadcast_add(&self.embed.positional_embeddings)?;
-        Ok(tokens.broadcast_mul(&self.keep)?)
+        let all: Vec<usize> = (0..self.config.num_tokens()).collect();
+        self.embed_slots(x.batch, x.observations, 0, Some(x), &all)
     }
 
     /// Embeds only the token `slots` (ascending) of each window, `[B, len, d]`.

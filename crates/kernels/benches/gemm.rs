@@ -182,6 +182,12 @@ fn bench_kernel(kernel: Kernel, ms: &[usize], reps: &dyn Fn(usize) -> usize, poo
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
+    // `cargo test --all-targets` runs bench binaries without `--bench`; the
+    // measurement (minutes of streaming 786 MB of weights) is for `cargo bench`.
+    if !args.iter().any(|a| a == "--bench") {
+        println!("gemm: skipped outside `cargo bench -p mgdt-kernels --bench gemm`");
+        return;
+    }
     let arg = |name: &str| {
         args.iter()
             .position(|a| a == name)

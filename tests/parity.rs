@@ -50,6 +50,26 @@ fn load(name: &str, backend: MatmulBackend) -> Case {
 }
 
 impl Case {
+    /// Timestep `ts`'s frame of every window, `[B, H, W, C]`.
+    fn frames_at(&self, ts: usize) -> Vec<u8> {
+        let c = self.model.config();
+        let (t, fl) = (c.window, c.frame_len());
+        self.observations
+            .chunks_exact(t * fl)
+            .flat_map(|w| w[ts * fl..(ts + 1) * fl].to_vec())
+            .collect()
+    }
+
+    /// The reference's action logits of every window's last timestep, `[B, A]`.
+    fn expected_last_actions(&self) -> Vec<f32> {
+        let c = self.model.config();
+        let (t, a) = (c.window, c.num_actions);
+        let want = self.expected["action_logits"].f32();
+        (0..self.batch)
+            .flat_map(|i| want[(i * t + t - 1) * a..(i * t + t) * a].to_vec())
+            .collect()
+    }
+
     fn inputs(&self) -> Inputs<'_> {
         Inputs {
             batch: self.batch,
@@ -118,12 +138,7 @@ fn check_policy_passes_on(name: &str, backend: MatmulBackend) {
     let case = load(name, backend);
     let c = case.model.config().clone();
     let (b, t) = (case.batch, c.window);
-    let first_frames: Vec<u8> = case
-        .observations
-        .chunks_exact(t * c.frame_len())
-        .flat_map(|w| w[..c.frame_len()].to_vec())
-        .collect();
-    let first = case.model.first_pass(b, &first_frames).unwrap();
+    let first = case.model.first_pass(b, &case.frames_at(0)).unwrap();
     let want_ret = case.expected["return_logits"].f32();
     let r = c.num_returns;
     let want_ret0: Vec<f32> = (0..b)
@@ -132,19 +147,14 @@ fn check_policy_passes_on(name: &str, backend: MatmulBackend) {
     let err = max_abs_diff(&flat(&first.return_logits), &want_ret0);
     assert!(
         err <= TOLERANCE,
-        "{name}: first pass return logits error {err}"
+        "{name} {backend:?}: first pass return logits error {err}"
     );
 
     let act = case.model.second_pass(&case.inputs(), &first).unwrap();
-    let a = c.num_actions;
-    let want_act = case.expected["action_logits"].f32();
-    let want_last: Vec<f32> = (0..b)
-        .flat_map(|i| want_act[(i * t + t - 1) * a..(i * t + t) * a].to_vec())
-        .collect();
-    let err = max_abs_diff(&flat(&act), &want_last);
+    let err = max_abs_diff(&flat(&act), &case.expected_last_actions());
     assert!(
         err <= TOLERANCE,
-        "{name}: second pass action logits error {err}"
+        "{name} {backend:?}: second pass action logits error {err}"
     );
 }
 
@@ -165,14 +175,8 @@ fn check_fused_pass(name: &str) {
     for backend in EXACT {
         let case = load(name, backend);
         let c = case.model.config().clone();
-        let (b, t, fl) = (case.batch, c.window, c.frame_len());
-        let frames_at = |ts: usize| -> Vec<u8> {
-            case.observations
-                .chunks_exact(t * fl)
-                .flat_map(|w| w[ts * fl..(ts + 1) * fl].to_vec())
-                .collect()
-        };
-        let first = case.model.first_pass(b, &frames_at(0)).unwrap();
+        let b = case.batch;
+        let first = case.model.first_pass(b, &case.frames_at(0)).unwrap();
         // Through the per-window cache path: split, then join in reverse and back.
         let parts = first.split().unwrap();
         let rev: Vec<&mgdt::FirstPass> = parts.iter().rev().collect();
@@ -181,14 +185,10 @@ fn check_fused_pass(name: &str) {
         let first = mgdt::FirstPass::concat(&joined).unwrap();
         let (act, next) = case
             .model
-            .second_pass_and_next_first(&case.inputs(), &first, &frames_at(1))
+            .second_pass_and_next_first(&case.inputs(), &first, &case.frames_at(1))
             .unwrap();
-        let (a, r) = (c.num_actions, c.num_returns);
-        let want_act = case.expected["action_logits"].f32();
-        let want_last: Vec<f32> = (0..b)
-            .flat_map(|i| want_act[(i * t + t - 1) * a..(i * t + t) * a].to_vec())
-            .collect();
-        let err = max_abs_diff(&flat(&act), &want_last);
+        let r = c.num_returns;
+        let err = max_abs_diff(&flat(&act), &case.expected_last_actions());
         assert!(
             err <= TOLERANCE,
             "{name} {backend:?}: fused action logits error {err}"
@@ -196,7 +196,7 @@ fn check_fused_pass(name: &str) {
         // The return logits of timestep 1's frame as if it were a window's first frame:
         // the reference's return logits at timestep 0 depend on that frame alone, so
         // compare against a separate first pass (itself checked against the reference above).
-        let separate = case.model.first_pass(b, &frames_at(1)).unwrap();
+        let separate = case.model.first_pass(b, &case.frames_at(1)).unwrap();
         let err = max_abs_diff(&flat(&next.return_logits), &flat(&separate.return_logits));
         assert!(
             err <= 1e-5,

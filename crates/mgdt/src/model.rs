@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use candle_core::{DType, Device, Tensor, D};
+use candle_core::{Device, Tensor, D};
 pub use mgdt_kernels::Precision;
 use mgdt_kernels::{PackedLinear, Pool};
 
@@ -749,9 +749,4 @@ fn extract_patches(c: &Config, observations: &[u8]) -> Vec<f32> {
         }
     }
     out
-}
-
-/// Converts a `[.., k]` logits tensor to nested f32 vectors (for tests and tools).
-pub fn to_vec3(t: &Tensor) -> Result<Vec<Vec<Vec<f32>>>> {
-    Ok(t.to_dtype(DType::F32)?.to_vec3()?)
 }

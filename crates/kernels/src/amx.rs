@@ -51,34 +51,54 @@ pub(crate) fn pack_weights(w: &[f32], k: usize, n: usize) -> AVec<u16> {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use x86::forward;
+pub(crate) use x86::{forward, KNOBS, STATS};
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{KB, NP};
-    use crate::bf16::f32_to_bf16_bits;
     use crate::pool::wait_until;
     use crate::scratch::AVec;
     use crate::util::{div_ceil, SendPtr};
-    use crate::Pool;
+    use crate::{Epilogue, Pool};
     use std::arch::asm;
     use std::sync::atomic::{AtomicUsize, Ordering};
 
-    /// Pairs of row tiles per work unit (512 rows).
-    const ROW_PAIRS: usize = 16;
-    /// Column panels per work unit (64 columns).
-    const GROUP: usize = 2;
-
-    /// k-blocks per chunk (256 values of k).
+    /// At most this many pairs of row tiles per work unit (512 rows): the
+    /// unit's activations for one K chunk (16 KiB per pair) stay in L2
+    /// while the unit's column panels pass over them.
+    const MAX_PAIRS: usize = 16;
+    /// k-blocks per activation packing part (512 values of k).
+    const PACK_KB: usize = 16;
+    /// At most this many column panels per work unit (1024 columns).
+    const MAX_GROUP: usize = 32;
+    /// Column panels per unit where the activations stay in L2 anyway.
+    const MIN_GROUP: usize = 8;
+    /// Bytes of partial sums per thread (pairs x panels x 4 KiB): they stay
+    /// in L2 between K chunks.
+    const CBUF_MAX: usize = 512 << 10;
+    /// A row block's packed activations up to this size stay in L2 from
+    /// one unit to the next.
+    const A_RESIDENT: usize = 768 << 10;
+    /// k-blocks per chunk (256 values of k): one panel's 16 KiB of weights
+    /// for a chunk stay in L1 while every pair of row tiles passes over
+    /// them. 8 was faster than 16 in a register-only microbenchmark (2.0
+    /// vs 1.85 TFLOP/s on one core: with 16, A and B no longer share L1).
     const KCH: usize = 8;
-    /// How far ahead (bytes) in the weight stream the kernel prefetches
-    /// (`prefetcht0`, every line, 8 k-blocks ahead). On the loaded 2-vCPU
-    /// VM it was faster than no prefetch in 3 of 3 paired runs at M = 36,
-    /// where the step is bound by streaming weights; a prefetch past the
-    /// end of the buffer is harmless (prefetches never fault).
-    const PREFETCH: usize = 8 * 2048;
     /// f32 accumulator row stride in bytes (32 columns).
     const CSTRIDE: usize = NP * 4;
+    /// Which block ahead of the current one (in a unit's order) the tile
+    /// calls prefetch.
+    const PF_AHEAD: usize = 2;
+    /// Bytes of one (panel, k-block) of packed weights: two 1 KiB tiles.
+    const BKB: usize = 2048;
+
+    // TEMPORARY tuning switches (removed before hand-off).
+    pub(crate) static STATS: [AtomicUsize; 6] = [const { AtomicUsize::new(0) }; 6];
+    pub(crate) static KNOBS: [AtomicUsize; 8] = [const { AtomicUsize::new(0) }; 8];
+    #[inline(always)]
+    pub(crate) fn knob(i: usize) -> usize {
+        KNOBS[i].load(Ordering::Relaxed)
+    }
 
     #[repr(C, align(64))]
     struct TileConfig {
@@ -107,7 +127,74 @@ mod x86 {
         }
     };
 
-    /// `out = x @ w + bias` on AMX. `bias` is padded to a multiple of 32.
+    /// How one call's output is cut into work units.
+    #[derive(Clone, Copy)]
+    struct Plan {
+        m: usize,
+        n: usize,
+        kblocks: usize,
+        mtiles: usize,
+        pairs: usize,
+        panels: usize,
+        /// Pairs of row tiles per row block.
+        mb: usize,
+        /// Panels per column group.
+        group: usize,
+        row_blocks: usize,
+        col_groups: usize,
+    }
+
+    impl Plan {
+        fn new(m: usize, n: usize, k: usize, threads: usize) -> Plan {
+            let kblocks = div_ceil(k, KB);
+            let mtiles = div_ceil(m, 16);
+            let pairs = div_ceil(mtiles, 2);
+            let panels = div_ceil(n, NP);
+            let row_blocks = div_ceil(pairs, MAX_PAIRS);
+            // Even row blocks (38 pairs -> 13 + 13 + 12, not 16 + 16 + 6).
+            let mb = div_ceil(pairs, row_blocks);
+            // A unit reads its row block's activations once (K chunk
+            // outermost). Where they stay in L2 across units (one row block
+            // of at most A_RESIDENT bytes) narrow groups are free, and ~4
+            // units per thread keep the dynamic hand-out balanced when a
+            // thread is descheduled. Otherwise wide groups cut the re-reads
+            // (M = 152, K = 5120: 1.6 MB of activations per unit), up to the
+            // partial-sum budget of CBUF_MAX bytes per thread.
+            let a_block = mb * 2 * kblocks * 1024;
+            let cbuf_max = if knob(6) == 0 { CBUF_MAX } else { knob(6) << 10 };
+            let cap = (cbuf_max / (mb * 4096)).clamp(1, MAX_GROUP);
+            let group = if row_blocks == 1 && a_block <= A_RESIDENT {
+                (panels / (4 * threads)).clamp(1, MIN_GROUP.min(cap))
+            } else {
+                div_ceil(panels, 2 * threads).clamp(1, cap)
+            };
+            let col_groups = div_ceil(panels, group);
+            Plan {
+                m,
+                n,
+                kblocks,
+                mtiles,
+                pairs,
+                panels,
+                mb,
+                group,
+                row_blocks,
+                col_groups,
+            }
+        }
+
+        fn units(&self) -> usize {
+            self.row_blocks * self.col_groups
+        }
+
+        /// f32 values of one thread's partial sums.
+        fn cslot(&self) -> usize {
+            self.mb * self.group * 32 * NP
+        }
+    }
+
+    /// `out = epi(x @ w + bias)` on AMX. `bias` is padded to a multiple of
+    /// 32.
     ///
     /// Only called when [`crate::cpu_features`] found AMX and the OS granted
     /// tile permission.
@@ -121,41 +208,53 @@ mod x86 {
         m: usize,
         out: &mut [f32],
         pool: &Pool,
+        epi: Epilogue,
     ) {
-        let kblocks = div_ceil(k, KB);
-        let mtiles = div_ceil(m, 16);
-        let pairs = div_ceil(mtiles, 2);
-        let panels = div_ceil(n, NP);
+        let plan = Plan::new(m, n, k, pool.threads());
+        let (kblocks, mtiles) = (plan.kblocks, plan.mtiles);
         let mut scratch = pool.lock_scratch();
-        let tile_elems = 16 * 32;
-        let apack = SendPtr::new(scratch.a.ensure(mtiles * kblocks * tile_elems * 2) as *mut u16);
-        // Work units: up to ROW_PAIRS pairs of row tiles x GROUP panels.
-        let row_chunks = div_ceil(pairs, ROW_PAIRS);
-        let col_groups = div_ceil(panels, GROUP);
-        let units = row_chunks * col_groups;
-        // One accumulator buffer per joining thread (at most `threads`).
-        let cslot = ROW_PAIRS.min(pairs) * 32 * NP;
+        let apack = SendPtr::new(scratch.a.ensure(mtiles * kblocks * 1024) as *mut u16);
+        let cslot = plan.cslot();
         let cbuf = SendPtr::new(scratch.c.ensure(pool.threads() * cslot * 4) as *mut f32);
         let xs = SendPtr::from_const(x.as_ptr());
         let outp = SendPtr::new(out.as_mut_ptr());
         let bp = SendPtr::from_const(packed.as_ptr());
         let biasp = SendPtr::from_const(bias.as_ptr());
         let next_pack = AtomicUsize::new(0);
-        let packed_tiles = AtomicUsize::new(0);
+        let packed_parts = AtomicUsize::new(0);
         let next_unit = AtomicUsize::new(0);
         let slots = AtomicUsize::new(0);
+        let units = plan.units();
+        // Packing parts: a row tile x PACK_KB k-blocks, so that even 3 row
+        // tiles (M = 36) split evenly between the threads.
+        let kparts = div_ceil(kblocks, PACK_KB);
+        let parts = mtiles * kparts;
         pool.run_job(&|| {
+            let tsc0 = unsafe { std::arch::x86_64::_rdtsc() };
             loop {
-                let mt = next_pack.fetch_add(1, Ordering::Relaxed);
-                if mt >= mtiles {
+                let part = next_pack.fetch_add(1, Ordering::Relaxed);
+                if part >= parts {
                     break;
                 }
-                // SAFETY: row tile `mt` of the scratch is written by the one
-                // thread that took it; x holds m*k floats.
-                unsafe { pack_rows(xs.get(), m, k, mt, kblocks, apack.get()) };
-                packed_tiles.fetch_add(1, Ordering::Release);
+                if knob(2) == 1 {
+                    packed_parts.fetch_add(1, Ordering::Release);
+                    continue;
+                }
+                let (mt, kp) = (part / kparts, part % kparts);
+                let kbs = kp * PACK_KB..((kp + 1) * PACK_KB).min(kblocks);
+                // SAFETY: each part (row tile, k-blocks) of the scratch is
+                // written by the one thread that took it; x holds m*k
+                // floats; the AMX kernel is only chosen on CPUs with
+                // AVX-512F.
+                unsafe {
+                    let dst = apack.get().add(mt * kblocks * 512);
+                    pack_rows_avx512(xs.get(), m, k, mt, kbs, dst)
+                };
+                packed_parts.fetch_add(1, Ordering::Release);
             }
-            wait_until(|| packed_tiles.load(Ordering::Acquire) == mtiles);
+            let tsc1 = unsafe { std::arch::x86_64::_rdtsc() };
+            wait_until(|| packed_parts.load(Ordering::Acquire) == parts);
+            let tsc2 = unsafe { std::arch::x86_64::_rdtsc() };
             let slot = slots.fetch_add(1, Ordering::Relaxed);
             // SAFETY: each joining thread gets its own slot (a thread joins a
             // job at most once, so slot < threads).
@@ -166,30 +265,28 @@ mod x86 {
                 if u >= units {
                     break;
                 }
-                let (rc, cg) = (u / col_groups, u % col_groups);
-                let prs = rc * ROW_PAIRS..((rc + 1) * ROW_PAIRS).min(pairs);
-                let pans = cg * GROUP..((cg + 1) * GROUP).min(panels);
+                let (rb, cg) = (u / plan.col_groups, u % plan.col_groups);
+                let prs = rb * plan.mb..((rb + 1) * plan.mb).min(plan.pairs);
+                let pans = cg * plan.group..((cg + 1) * plan.group).min(plan.panels);
                 // SAFETY: AMX is available and permitted (checked when the
                 // kernel was chosen); tiles are configured for this thread
                 // before the first tile instruction; each unit writes
-                // disjoint output tiles.
+                // disjoint output tiles; `c` holds this thread's cslot.
                 unsafe {
                     if !configured {
                         configure_tiles();
                         configured = true;
                     }
                     compute(
+                        &plan,
                         apack.get(),
                         bp.get(),
                         biasp.get(),
                         outp.get(),
                         c,
-                        m,
-                        n,
-                        kblocks,
-                        mtiles,
                         prs,
                         pans,
+                        epi,
                     );
                 }
             }
@@ -197,6 +294,11 @@ mod x86 {
                 // SAFETY: tiles were configured on this thread.
                 unsafe { release_tiles() };
             }
+            let tsc3 = unsafe { std::arch::x86_64::_rdtsc() };
+            let s = if slot == 0 { 0 } else { 3 };
+            STATS[s].fetch_add((tsc1 - tsc0) as usize, Ordering::Relaxed);
+            STATS[s + 1].fetch_add((tsc2 - tsc1) as usize, Ordering::Relaxed);
+            STATS[s + 2].fetch_add((tsc3 - tsc2) as usize, Ordering::Relaxed);
         });
     }
 
@@ -217,95 +319,209 @@ mod x86 {
         asm!("tilerelease", options(nostack, nomem));
     }
 
-    /// Rounds and packs the 16 rows of row tile `mt` into `[kb][16][32]`.
+    /// Rounds and packs the 16 rows of row tile `mt` into `[kb][16][32]`
+    /// at `tile`, 16 values at a time, with the rounding of
+    /// [`crate::f32_to_bf16_bits`] (ties to even, NaN quieted; not the
+    /// hardware `vcvtne2ps2bf16`, which flushes denormals).
     ///
     /// # Safety
-    /// `x` holds `m * k` floats; `apack` holds all row tiles.
-    unsafe fn pack_rows(
+    /// AVX-512F present; `x` holds `m * k` floats; `tile` has room for
+    /// `kblocks * 512` values, 32-byte aligned; packs k-blocks `kbs`.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn pack_rows_avx512(
         x: *const f32,
         m: usize,
         k: usize,
         mt: usize,
-        kblocks: usize,
-        apack: *mut u16,
+        kbs: std::ops::Range<usize>,
+        tile: *mut u16,
     ) {
-        let tile = std::slice::from_raw_parts_mut(apack.add(mt * kblocks * 512), kblocks * 512);
+        use crate::activation::x86::tail_mask;
+        use std::arch::x86_64::*;
+        #[inline(always)]
+        unsafe fn round16(v: __m512) -> __m256i {
+            let bits = _mm512_castps_si512(v);
+            let hi = _mm512_srli_epi32::<16>(bits);
+            let lsb = _mm512_and_si512(hi, _mm512_set1_epi32(1));
+            let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(
+                _mm512_add_epi32(bits, _mm512_set1_epi32(0x7fff)),
+                lsb,
+            ));
+            let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(v, v);
+            let quiet = _mm512_or_si512(hi, _mm512_set1_epi32(0x0040));
+            _mm512_cvtepi32_epi16(_mm512_mask_blend_epi32(nan, rounded, quiet))
+        }
         for r in 0..16 {
             let row = mt * 16 + r;
-            if row < m {
-                let src = std::slice::from_raw_parts(x.add(row * k), k);
-                for kb in 0..kblocks {
-                    let dst = &mut tile[kb * 512 + r * 32..kb * 512 + r * 32 + 32];
-                    let lo = kb * KB;
-                    let hi = (lo + KB).min(k);
-                    for (d, &s) in dst.iter_mut().zip(&src[lo..hi]) {
-                        *d = f32_to_bf16_bits(s);
-                    }
-                    for d in dst.iter_mut().skip(hi - lo) {
-                        *d = 0;
-                    }
-                }
-            } else {
-                for kb in 0..kblocks {
-                    tile[kb * 512 + r * 32..kb * 512 + r * 32 + 32].fill(0);
+            if row + 1 < m && r < 15 {
+                // The next row's run starts far away: ask for it early.
+                let next = x.add((row + 1) * k + kbs.start * KB) as *const i8;
+                _mm_prefetch::<_MM_HINT_T0>(next);
+                _mm_prefetch::<_MM_HINT_T0>(next.add(64));
+            }
+            for kb in kbs.clone() {
+                let dst = tile.add(kb * 512 + r * 32) as *mut __m256i;
+                if row < m {
+                    let src = x.add(row * k + kb * KB);
+                    let left = k - kb * KB;
+                    let lo = _mm512_maskz_loadu_ps(tail_mask(left), src);
+                    let hi = _mm512_maskz_loadu_ps(tail_mask(left.saturating_sub(16)), src.add(16));
+                    _mm256_store_si256(dst, round16(lo));
+                    _mm256_store_si256(dst.add(1), round16(hi));
+                } else {
+                    _mm256_store_si256(dst, _mm256_setzero_si256());
+                    _mm256_store_si256(dst.add(1), _mm256_setzero_si256());
                 }
             }
         }
     }
 
+    /// One work unit: row tiles of `pairs` x the columns of `panels`.
+    ///
+    /// Order: K chunk outermost, then panel, then pair, so a chunk's
+    /// activations for the unit stay in L2 across its panels and a panel's
+    /// chunk of weights stays in L1 across its pairs; partial sums go to
+    /// `cbuf` between chunks, and the last chunk finishes each 32 x 32
+    /// block into `out` while it is hot.
+    ///
+    /// The weights are read from DRAM once per call; each tile call also
+    /// prefetches (into L2) its share of the next panel-chunk of weights,
+    /// so the stream runs at DRAM speed while the tiles compute.
     #[allow(clippy::too_many_arguments)]
     unsafe fn compute(
+        plan: &Plan,
         apack: *const u16,
         bpack: *const u16,
         bias: *const f32,
         out: *mut f32,
         cbuf: *mut f32,
-        m: usize,
-        n: usize,
-        kblocks: usize,
-        mtiles: usize,
         pairs: std::ops::Range<usize>,
         panels: std::ops::Range<usize>,
+        epi: Epilogue,
     ) {
+        let (m, n, kblocks, mtiles) = (plan.m, plan.n, plan.kblocks, plan.mtiles);
         let t0 = pairs.start * 2;
         let t1 = (pairs.end * 2).min(mtiles);
-        for jp in panels {
-            let bpanel = bpack.add(jp * kblocks * 1024);
-            let mut kc0 = 0;
-            while kc0 < kblocks {
-                let kch = KCH.min(kblocks - kc0);
-                let b = bpanel.add(kc0 * 1024);
+        let calls = pairs.len();
+        // Lines of the next panel-chunk each tile call prefetches per
+        // k-block, so that all calls of a block together cover its 32
+        // lines per k-block.
+        let npf = if knob(0) == 1 {
+            0
+        } else {
+            div_ceil(BKB / 64, calls)
+        };
+        let bbase = bpack as *const u8;
+        let block = |jp: usize, kc0: usize| bbase.add((jp * kblocks + kc0) * BKB);
+        let gw = panels.len();
+        let nblocks = div_ceil(kblocks, KCH) * gw;
+        // Block `i` of the unit's order (chunk-major, then panel).
+        let block_at =
+            |i: usize| (i < nblocks).then(|| block(panels.start + i % gw, (i / gw) * KCH));
+        let mut kc0 = 0;
+        while kc0 < kblocks {
+            let kch = KCH.min(kblocks - kc0);
+            let first = kc0 == 0;
+            let last = kc0 + kch == kblocks;
+            for (gi, jp) in panels.clone().enumerate() {
+                let b = block(jp, kc0);
+                let ahead = if knob(4) == 0 { PF_AHEAD } else { knob(4) };
+                let next = block_at((kc0 / KCH) * gw + gi + ahead);
                 let mut t = t0;
+                let mut call = 0;
                 while t < t1 {
+                    let pair = (t - t0) / 2;
                     let a0 = apack.add((t * kblocks + kc0) * 512);
-                    let c = cbuf.add((t - t0) * 16 * NP);
-                    if t + 1 < t1 {
+                    let c = cbuf.add((pair * gw + gi) * 32 * NP);
+                    let (pf, np) = match next {
+                        Some(nb) => (nb.add(call * npf * kch * 64), npf),
+                        None => (b, 0),
+                    };
+                    let two = t + 1 < t1;
+                    if two {
                         let a1 = apack.add(((t + 1) * kblocks + kc0) * 512);
-                        tile_2x2(a0, a1, b, c, kch, kc0 == 0);
-                        t += 2;
+                        if knob(1) > 0 {
+                            tile_2x2_apf(a0, a1, b as *const u16, c, kch, first, pf, np);
+                        } else {
+                            tile_2x2(a0, a1, b as *const u16, c, kch, first, pf, np);
+                        }
                     } else {
-                        tile_1x2(a0, b, c, kch, kc0 == 0);
-                        t += 1;
+                        tile_1x2(a0, b as *const u16, c, kch, first, pf, np);
+                    }
+                    if last && knob(3) == 2 {
+                        static mut DUMMY: [f32; 4096] = [0.0; 4096];
+                        finish(
+                            c,
+                            bias,
+                            std::ptr::addr_of_mut!(DUMMY) as *mut f32,
+                            32,
+                            32,
+                            0,
+                            0,
+                            epi,
+                        );
+                    } else if last && knob(3) == 0 {
+                        finish(c, bias, out, m, n, t * 16, jp * NP, epi);
+                    }
+                    t += if two { 2 } else { 1 };
+                    call += 1;
+                }
+            }
+            kc0 += kch;
+        }
+    }
+
+    /// Writes the valid part of one 32 x 32 block of sums (`c`, stride 32)
+    /// whose top-left output element is `(row0, col0)`: `epi(c + bias)`.
+    ///
+    /// # Safety
+    /// AVX-512F present; `out` is `m x n`, `bias` has 32 values from `col0`.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn finish(
+        c: *const f32,
+        bias: *const f32,
+        out: *mut f32,
+        m: usize,
+        n: usize,
+        row0: usize,
+        col0: usize,
+        epi: Epilogue,
+    ) {
+        use crate::activation::x86::{gelu16, tail_mask};
+        use std::arch::x86_64::*;
+        let cols = NP.min(n - col0);
+        let (m0, m1) = (tail_mask(cols), tail_mask(cols.saturating_sub(16)));
+        let b0 = _mm512_loadu_ps(bias.add(col0));
+        let b1 = _mm512_loadu_ps(bias.add(col0 + 16));
+        let rows = (row0 + 32).min(m) - row0;
+        // One loop per epilogue, so the row loop has no branch.
+        macro_rules! rows {
+            (|$s:ident, $d:ident, $mk:ident| $v:expr) => {
+                for r in 0..rows {
+                    let acc = c.add(r * NP);
+                    let dst = out.add((row0 + r) * n + col0);
+                    for (h, b, $mk) in [(0, b0, m0), (16, b1, m1)] {
+                        let $s = _mm512_add_ps(_mm512_load_ps(acc.add(h)), b);
+                        let $d = dst.add(h);
+                        _mm512_mask_storeu_ps($d, $mk, $v);
                     }
                 }
-                kc0 += kch;
-            }
-            // Epilogue: bias and the valid rows/columns into `out`.
-            let c0 = jp * NP;
-            let cols = NP.min(n - c0);
-            let bias = std::slice::from_raw_parts(bias.add(c0), cols);
-            for row in t0 * 16..(t1 * 16).min(m) {
-                let acc = std::slice::from_raw_parts(cbuf.add((row - t0 * 16) * NP), cols);
-                let dst = std::slice::from_raw_parts_mut(out.add(row * n + c0), cols);
-                for ((d, &a), &b) in dst.iter_mut().zip(acc).zip(bias) {
-                    *d = a + b;
-                }
-            }
+            };
+        }
+        match epi {
+            Epilogue::Store => rows!(|s, _d, _m| s),
+            Epilogue::Gelu => rows!(|s, _d, _m| gelu16(s)),
+            Epilogue::AddTo => rows!(|s, d, mk| _mm512_add_ps(_mm512_maskz_loadu_ps(mk, d), s)),
         }
     }
 
     /// C (32 x 32 f32 at `c`, row stride 128 B) (+)= A0/A1 tiles x B tiles
-    /// over `kch` k-blocks.
+    /// over `kch` k-blocks, issuing `np` `prefetcht1` lines from `pf` per
+    /// k-block (into L2: a core keeps more L2 misses than L1 misses in
+    /// flight, and DRAM streaming with two threads measured 22-23 GB/s with
+    /// `prefetcht1` against 16-19 GB/s with `prefetcht0`).
+    #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     unsafe fn tile_2x2(
         a0: *const u16,
@@ -314,6 +530,8 @@ mod x86 {
         c: *mut f32,
         kch: usize,
         zero: bool,
+        pf: *const u8,
+        np: usize,
     ) {
         asm!(
             "test {zero:e}, {zero:e}",
@@ -334,38 +552,15 @@ mod x86 {
             "tileloadd tmm5, [{a1} + {s}*1]",
             "tileloadd tmm7, [{b} + {s}*1 + 1024]",
             "tdpbf16ps tmm0, tmm4, tmm6",
-            "prefetcht0 [{b} + {pf} + 0]",
-            "prefetcht0 [{b} + {pf} + 64]",
-            "prefetcht0 [{b} + {pf} + 128]",
-            "prefetcht0 [{b} + {pf} + 192]",
-            "prefetcht0 [{b} + {pf} + 256]",
-            "prefetcht0 [{b} + {pf} + 320]",
-            "prefetcht0 [{b} + {pf} + 384]",
-            "prefetcht0 [{b} + {pf} + 448]",
-            "prefetcht0 [{b} + {pf} + 512]",
-            "prefetcht0 [{b} + {pf} + 576]",
-            "prefetcht0 [{b} + {pf} + 640]",
-            "prefetcht0 [{b} + {pf} + 704]",
-            "prefetcht0 [{b} + {pf} + 768]",
-            "prefetcht0 [{b} + {pf} + 832]",
-            "prefetcht0 [{b} + {pf} + 896]",
-            "prefetcht0 [{b} + {pf} + 960]",
-            "prefetcht0 [{b} + {pf} + 1024]",
-            "prefetcht0 [{b} + {pf} + 1088]",
-            "prefetcht0 [{b} + {pf} + 1152]",
-            "prefetcht0 [{b} + {pf} + 1216]",
-            "prefetcht0 [{b} + {pf} + 1280]",
-            "prefetcht0 [{b} + {pf} + 1344]",
-            "prefetcht0 [{b} + {pf} + 1408]",
-            "prefetcht0 [{b} + {pf} + 1472]",
-            "prefetcht0 [{b} + {pf} + 1536]",
-            "prefetcht0 [{b} + {pf} + 1600]",
-            "prefetcht0 [{b} + {pf} + 1664]",
-            "prefetcht0 [{b} + {pf} + 1728]",
-            "prefetcht0 [{b} + {pf} + 1792]",
-            "prefetcht0 [{b} + {pf} + 1856]",
-            "prefetcht0 [{b} + {pf} + 1920]",
-            "prefetcht0 [{b} + {pf} + 1984]",
+            "mov {t}, {np}",
+            "test {t}, {t}",
+            "jz 5f",
+            "4:",
+            "prefetcht1 [{pf}]",
+            "add {pf}, 64",
+            "dec {t}",
+            "jnz 4b",
+            "5:",
             "tdpbf16ps tmm1, tmm4, tmm7",
             "tdpbf16ps tmm2, tmm5, tmm6",
             "tdpbf16ps tmm3, tmm5, tmm7",
@@ -382,7 +577,114 @@ mod x86 {
             c = in(reg) c,
             cs = in(reg) CSTRIDE,
             s = in(reg) 64usize,
-            pf = in(reg) PREFETCH,
+            np = in(reg) np,
+            t = out(reg) _,
+            pf = inout(reg) pf => _,
+            a0 = inout(reg) a0 => _,
+            a1 = inout(reg) a1 => _,
+            b = inout(reg) b => _,
+            n = inout(reg) kch => _,
+            options(nostack),
+        );
+    }
+
+    /// C (32 x 32 f32 at `c`, row stride 128 B) (+)= A0/A1 tiles x B tiles
+    /// over `kch` k-blocks, issuing `np` `prefetcht1` lines from `pf` per
+    /// k-block (into L2: a core keeps more L2 misses than L1 misses in
+    /// flight, and DRAM streaming with two threads measured 22-23 GB/s with
+    /// `prefetcht1` against 16-19 GB/s with `prefetcht0`).
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    unsafe fn tile_2x2_apf(
+        a0: *const u16,
+        a1: *const u16,
+        b: *const u16,
+        c: *mut f32,
+        kch: usize,
+        zero: bool,
+        pf: *const u8,
+        np: usize,
+    ) {
+        asm!(
+            "test {zero:e}, {zero:e}",
+            "jz 2f",
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            "jmp 3f",
+            "2:",
+            "tileloadd tmm0, [{c} + {cs}*1]",
+            "tileloadd tmm1, [{c} + {cs}*1 + 64]",
+            "tileloadd tmm2, [{c} + {cs}*1 + 2048]",
+            "tileloadd tmm3, [{c} + {cs}*1 + 2112]",
+            "3:",
+            "tileloadd tmm4, [{a0} + {s}*1]",
+            "tileloadd tmm6, [{b} + {s}*1]",
+            "tileloadd tmm5, [{a1} + {s}*1]",
+            "tileloadd tmm7, [{b} + {s}*1 + 1024]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "mov {t}, {np}",
+            "test {t}, {t}",
+            "jz 5f",
+            "4:",
+            "prefetcht1 [{pf}]",
+            "add {pf}, 64",
+            "dec {t}",
+            "jnz 4b",
+            "5:",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "prefetcht0 [{a0} + {ad} + 0]",
+            "prefetcht0 [{a1} + {ad} + 0]",
+            "prefetcht0 [{a0} + {ad} + 64]",
+            "prefetcht0 [{a1} + {ad} + 64]",
+            "prefetcht0 [{a0} + {ad} + 128]",
+            "prefetcht0 [{a1} + {ad} + 128]",
+            "prefetcht0 [{a0} + {ad} + 192]",
+            "prefetcht0 [{a1} + {ad} + 192]",
+            "prefetcht0 [{a0} + {ad} + 256]",
+            "prefetcht0 [{a1} + {ad} + 256]",
+            "prefetcht0 [{a0} + {ad} + 320]",
+            "prefetcht0 [{a1} + {ad} + 320]",
+            "prefetcht0 [{a0} + {ad} + 384]",
+            "prefetcht0 [{a1} + {ad} + 384]",
+            "prefetcht0 [{a0} + {ad} + 448]",
+            "prefetcht0 [{a1} + {ad} + 448]",
+            "prefetcht0 [{a0} + {ad} + 512]",
+            "prefetcht0 [{a1} + {ad} + 512]",
+            "prefetcht0 [{a0} + {ad} + 576]",
+            "prefetcht0 [{a1} + {ad} + 576]",
+            "prefetcht0 [{a0} + {ad} + 640]",
+            "prefetcht0 [{a1} + {ad} + 640]",
+            "prefetcht0 [{a0} + {ad} + 704]",
+            "prefetcht0 [{a1} + {ad} + 704]",
+            "prefetcht0 [{a0} + {ad} + 768]",
+            "prefetcht0 [{a1} + {ad} + 768]",
+            "prefetcht0 [{a0} + {ad} + 832]",
+            "prefetcht0 [{a1} + {ad} + 832]",
+            "prefetcht0 [{a0} + {ad} + 896]",
+            "prefetcht0 [{a1} + {ad} + 896]",
+            "prefetcht0 [{a0} + {ad} + 960]",
+            "prefetcht0 [{a1} + {ad} + 960]",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            "add {a0}, 1024",
+            "add {a1}, 1024",
+            "add {b}, 2048",
+            "dec {n}",
+            "jnz 3b",
+            "tilestored [{c} + {cs}*1], tmm0",
+            "tilestored [{c} + {cs}*1 + 64], tmm1",
+            "tilestored [{c} + {cs}*1 + 2048], tmm2",
+            "tilestored [{c} + {cs}*1 + 2112], tmm3",
+            zero = in(reg) zero as u32,
+            c = in(reg) c,
+            cs = in(reg) CSTRIDE,
+            s = in(reg) 64usize,
+            np = in(reg) np,
+            ad = in(reg) knob(1) * 1024,
+            t = out(reg) _,
+            pf = inout(reg) pf => _,
             a0 = inout(reg) a0 => _,
             a1 = inout(reg) a1 => _,
             b = inout(reg) b => _,
@@ -393,7 +695,15 @@ mod x86 {
 
     /// As [`tile_2x2`] for a single row tile (16 x 32 f32 at `c`).
     #[inline(always)]
-    unsafe fn tile_1x2(a0: *const u16, b: *const u16, c: *mut f32, kch: usize, zero: bool) {
+    unsafe fn tile_1x2(
+        a0: *const u16,
+        b: *const u16,
+        c: *mut f32,
+        kch: usize,
+        zero: bool,
+        pf: *const u8,
+        np: usize,
+    ) {
         asm!(
             "test {zero:e}, {zero:e}",
             "jz 2f",
@@ -408,38 +718,15 @@ mod x86 {
             "tileloadd tmm6, [{b} + {s}*1]",
             "tileloadd tmm7, [{b} + {s}*1 + 1024]",
             "tdpbf16ps tmm0, tmm4, tmm6",
-            "prefetcht0 [{b} + {pf} + 0]",
-            "prefetcht0 [{b} + {pf} + 64]",
-            "prefetcht0 [{b} + {pf} + 128]",
-            "prefetcht0 [{b} + {pf} + 192]",
-            "prefetcht0 [{b} + {pf} + 256]",
-            "prefetcht0 [{b} + {pf} + 320]",
-            "prefetcht0 [{b} + {pf} + 384]",
-            "prefetcht0 [{b} + {pf} + 448]",
-            "prefetcht0 [{b} + {pf} + 512]",
-            "prefetcht0 [{b} + {pf} + 576]",
-            "prefetcht0 [{b} + {pf} + 640]",
-            "prefetcht0 [{b} + {pf} + 704]",
-            "prefetcht0 [{b} + {pf} + 768]",
-            "prefetcht0 [{b} + {pf} + 832]",
-            "prefetcht0 [{b} + {pf} + 896]",
-            "prefetcht0 [{b} + {pf} + 960]",
-            "prefetcht0 [{b} + {pf} + 1024]",
-            "prefetcht0 [{b} + {pf} + 1088]",
-            "prefetcht0 [{b} + {pf} + 1152]",
-            "prefetcht0 [{b} + {pf} + 1216]",
-            "prefetcht0 [{b} + {pf} + 1280]",
-            "prefetcht0 [{b} + {pf} + 1344]",
-            "prefetcht0 [{b} + {pf} + 1408]",
-            "prefetcht0 [{b} + {pf} + 1472]",
-            "prefetcht0 [{b} + {pf} + 1536]",
-            "prefetcht0 [{b} + {pf} + 1600]",
-            "prefetcht0 [{b} + {pf} + 1664]",
-            "prefetcht0 [{b} + {pf} + 1728]",
-            "prefetcht0 [{b} + {pf} + 1792]",
-            "prefetcht0 [{b} + {pf} + 1856]",
-            "prefetcht0 [{b} + {pf} + 1920]",
-            "prefetcht0 [{b} + {pf} + 1984]",
+            "mov {t}, {np}",
+            "test {t}, {t}",
+            "jz 5f",
+            "4:",
+            "prefetcht1 [{pf}]",
+            "add {pf}, 64",
+            "dec {t}",
+            "jnz 4b",
+            "5:",
             "tdpbf16ps tmm1, tmm4, tmm7",
             "add {a0}, 1024",
             "add {b}, 2048",
@@ -451,7 +738,9 @@ mod x86 {
             c = in(reg) c,
             cs = in(reg) CSTRIDE,
             s = in(reg) 64usize,
-            pf = in(reg) PREFETCH,
+            np = in(reg) np,
+            t = out(reg) _,
+            pf = inout(reg) pf => _,
             a0 = inout(reg) a0 => _,
             b = inout(reg) b => _,
             n = inout(reg) kch => _,

@@ -25,7 +25,7 @@ use crate::scratch::AVec;
 #[cfg(target_arch = "x86_64")]
 use crate::util::{div_ceil, SendPtr};
 #[cfg(target_arch = "x86_64")]
-use crate::Pool;
+use crate::{Epilogue, Pool};
 #[cfg(target_arch = "x86_64")]
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -39,6 +39,12 @@ const MC: usize = 16 * MR;
 /// Column panels per work unit (128 columns).
 #[cfg(target_arch = "x86_64")]
 const GROUP: usize = 4;
+
+// TEMPORARY tuning knob.
+#[cfg(target_arch = "x86_64")]
+fn pf_knob() -> usize {
+    crate::amx::KNOBS[5].load(Ordering::Relaxed)
+}
 
 /// Packs `w` (`[k, n]` row-major) into `[panel][k][NR]`, optionally rounding
 /// every weight to bf16 first.
@@ -73,11 +79,23 @@ pub(crate) fn forward(
     out: &mut [f32],
     pool: &Pool,
     round: bool,
+    epi: Epilogue,
 ) {
     let blocks = div_ceil(m, MR);
     let panels = div_ceil(n, NR);
     let mut scratch = pool.lock_scratch();
     let apack = SendPtr::new(scratch.a.ensure(blocks * k * MR * 4) as *mut f32);
+    // Partial K sums live in `out` itself, except for AddTo, where `out`
+    // holds the residual until the finished sum is added: then each thread
+    // keeps its unit's partials in its own slot.
+    let ldp = GROUP * NR;
+    let slot = MC.min(blocks * MR) * ldp;
+    let partials = if epi == Epilogue::AddTo && k > KC {
+        SendPtr::new(scratch.c.ensure(pool.threads() * slot * 4) as *mut f32)
+    } else {
+        SendPtr::new(std::ptr::null_mut())
+    };
+    let slots = AtomicUsize::new(0);
     let xs = SendPtr::from_const(x.as_ptr());
     let outp = SendPtr::new(out.as_mut_ptr());
     let bp = SendPtr::from_const(packed.as_ptr());
@@ -106,6 +124,16 @@ pub(crate) fn forward(
             packed_blocks.fetch_add(1, Ordering::Release);
         }
         wait_until(|| packed_blocks.load(Ordering::Acquire) == blocks);
+        let part = if partials.get().is_null() {
+            None
+        } else {
+            // SAFETY: one slot per joining thread (each joins at most once).
+            Some(unsafe {
+                partials
+                    .get()
+                    .add(slots.fetch_add(1, Ordering::Relaxed) * slot)
+            })
+        };
         // Phase 2: output tiles; every unit writes its own rows x columns.
         loop {
             let u = next_unit.fetch_add(1, Ordering::Relaxed);
@@ -123,11 +151,13 @@ pub(crate) fn forward(
                     bp.get(),
                     biasp.get(),
                     outp.get(),
+                    part,
                     m,
                     k,
                     n,
                     rows,
                     cols,
+                    epi,
                 );
             }
         }
@@ -170,11 +200,13 @@ unsafe fn compute(
     bpack: *const f32,
     bias: *const f32,
     out: *mut f32,
+    partials: Option<*mut f32>,
     m: usize,
     k: usize,
     n: usize,
     blocks: std::ops::Range<usize>,
     panels: std::ops::Range<usize>,
+    epi: Epilogue,
 ) {
     let row0 = blocks.start * MR;
     let row1 = (blocks.end * MR).min(m);
@@ -197,13 +229,49 @@ unsafe fn compute(
                 };
                 let b = bpack.add((jp * k + pc) * NR);
                 let bi = bias.add(jp * NR);
+                // The next micro-panel of this unit comes from DRAM: each
+                // call of this one prefetches its share of it (into L2).
+                let next = if jp + 1 < panels.end {
+                    Some(bpack.add(((jp + 1) * k + pc) * NR))
+                } else if pc + kc < k {
+                    Some(bpack.add((panels.start * k + pc + kc) * NR))
+                } else {
+                    None
+                };
+                let calls = div_ceil(mc, MR);
+                let lines = if pf_knob() == 1 {
+                    0
+                } else {
+                    div_ceil(KC * NR * 4 / 64, calls)
+                };
+                let mut call = 0;
                 let mut ib = 0;
                 while ib < mc {
+                    if let Some(nb) = next {
+                        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
+                        let p = nb as *const i8;
+                        for l in call * lines..(call + 1) * lines {
+                            _mm_prefetch::<_MM_HINT_T1>(p.add(l * 64));
+                        }
+                    }
+                    call += 1;
                     let rows = MR.min(mc - ib);
                     let row = ic + ib;
                     let a = apack.add((row / MR) * k * MR + pc * MR);
-                    let c = out.add(row * n + jp * NR);
-                    ukr_dispatch(rows, kc, a, b, c, n, bi, pc == 0, m0, m1);
+                    let d = out.add(row * n + jp * NR);
+                    let (c, ldc) = match partials {
+                        Some(p) => (
+                            p.add((row - row0) * GROUP * NR + (jp - panels.start) * NR),
+                            GROUP * NR,
+                        ),
+                        None => (d, n),
+                    };
+                    let f = Finish {
+                        first: pc == 0,
+                        last: pc + kc == k,
+                        epi,
+                    };
+                    ukr_dispatch(rows, kc, a, b, c, ldc, d, n, bi, f, m0, m1);
                     ib += MR;
                 }
             }
@@ -224,34 +292,50 @@ unsafe fn ukr_dispatch(
     b: *const f32,
     c: *mut f32,
     ldc: usize,
+    d: *mut f32,
+    ldd: usize,
     bias: *const f32,
-    first: bool,
+    f: Finish,
     m0: u16,
     m1: u16,
 ) {
     match rows {
-        12 => ukr::<12>(kc, a, b, c, ldc, bias, first, m0, m1),
-        11 => ukr::<11>(kc, a, b, c, ldc, bias, first, m0, m1),
-        10 => ukr::<10>(kc, a, b, c, ldc, bias, first, m0, m1),
-        9 => ukr::<9>(kc, a, b, c, ldc, bias, first, m0, m1),
-        8 => ukr::<8>(kc, a, b, c, ldc, bias, first, m0, m1),
-        7 => ukr::<7>(kc, a, b, c, ldc, bias, first, m0, m1),
-        6 => ukr::<6>(kc, a, b, c, ldc, bias, first, m0, m1),
-        5 => ukr::<5>(kc, a, b, c, ldc, bias, first, m0, m1),
-        4 => ukr::<4>(kc, a, b, c, ldc, bias, first, m0, m1),
-        3 => ukr::<3>(kc, a, b, c, ldc, bias, first, m0, m1),
-        2 => ukr::<2>(kc, a, b, c, ldc, bias, first, m0, m1),
-        1 => ukr::<1>(kc, a, b, c, ldc, bias, first, m0, m1),
+        12 => ukr::<12>(kc, a, b, c, ldc, d, ldd, bias, f, m0, m1),
+        11 => ukr::<11>(kc, a, b, c, ldc, d, ldd, bias, f, m0, m1),
+        10 => ukr::<10>(kc, a, b, c, ldc, d, ldd, bias, f, m0, m1),
+        9 => ukr::<9>(kc, a, b, c, ldc, d, ldd, bias, f, m0, m1),
+        8 => ukr::<8>(kc, a, b, c, ldc, d, ldd, bias, f, m0, m1),
+        7 => ukr::<7>(kc, a, b, c, ldc, d, ldd, bias, f, m0, m1),
+        6 => ukr::<6>(kc, a, b, c, ldc, d, ldd, bias, f, m0, m1),
+        5 => ukr::<5>(kc, a, b, c, ldc, d, ldd, bias, f, m0, m1),
+        4 => ukr::<4>(kc, a, b, c, ldc, d, ldd, bias, f, m0, m1),
+        3 => ukr::<3>(kc, a, b, c, ldc, d, ldd, bias, f, m0, m1),
+        2 => ukr::<2>(kc, a, b, c, ldc, d, ldd, bias, f, m0, m1),
+        1 => ukr::<1>(kc, a, b, c, ldc, d, ldd, bias, f, m0, m1),
         _ => unreachable!("row count {rows} outside 1..=MR"),
     }
 }
 
-/// `R` rows x 32 columns over `kc` steps of k.
+/// Where a micro-kernel call sits in the K loop and what its last call
+/// stores.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Finish {
+    /// First K block: start from the bias instead of the partials.
+    first: bool,
+    /// Last K block: apply `epi` and store into the destination.
+    last: bool,
+    epi: Epilogue,
+}
+
+/// `R` rows x 32 columns over `kc` steps of k: partial sums are read from
+/// and written to `c` (stride `ldc`), except that the last K block writes
+/// the finished value into `d` (stride `ldd`; `d` may equal `c`).
 ///
 /// # Safety
 /// AVX-512F present; `a` holds `kc * MR` floats, `b` holds `kc * NR` floats
-/// (64-byte aligned), `bias` 32 floats, and `c` rows `0..R` at stride `ldc`
-/// are writable where the masks are set.
+/// (64-byte aligned), `bias` 32 floats, and `c`/`d` rows `0..R` are
+/// readable and writable where the masks are set.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
@@ -262,11 +346,14 @@ unsafe fn ukr<const R: usize>(
     b: *const f32,
     c: *mut f32,
     ldc: usize,
+    d: *mut f32,
+    ldd: usize,
     bias: *const f32,
-    first: bool,
+    f: Finish,
     m0: u16,
     m1: u16,
 ) {
+    use crate::activation::x86::apply;
     use std::arch::x86_64::*;
     // Each K block is summed from zero and then added to the running total
     // (bias for the first block): blocked summation keeps the rounding error
@@ -286,7 +373,7 @@ unsafe fn ukr<const R: usize>(
         a = a.add(MR);
         b = b.add(NR);
     }
-    if first {
+    if f.first {
         let b0 = _mm512_loadu_ps(bias);
         let b1 = _mm512_loadu_ps(bias.add(16));
         for r in 0..R {
@@ -299,8 +386,16 @@ unsafe fn ukr<const R: usize>(
             c1[r] = _mm512_add_ps(c1[r], _mm512_maskz_loadu_ps(m1, c.add(r * ldc + 16)));
         }
     }
-    for r in 0..R {
-        _mm512_mask_storeu_ps(c.add(r * ldc), m0, c0[r]);
-        _mm512_mask_storeu_ps(c.add(r * ldc + 16), m1, c1[r]);
+    if f.last {
+        for r in 0..R {
+            let (d0, d1) = (d.add(r * ldd), d.add(r * ldd + 16));
+            _mm512_mask_storeu_ps(d0, m0, apply(f.epi, c0[r], d0, m0));
+            _mm512_mask_storeu_ps(d1, m1, apply(f.epi, c1[r], d1, m1));
+        }
+    } else {
+        for r in 0..R {
+            _mm512_mask_storeu_ps(c.add(r * ldc), m0, c0[r]);
+            _mm512_mask_storeu_ps(c.add(r * ldc + 16), m1, c1[r]);
+        }
     }
 }

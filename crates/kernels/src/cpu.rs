@@ -50,7 +50,11 @@ impl CpuFeatures {
                 }
             }
             Kernel::Bf16Amx => {
-                if !self.amx_bf16 {
+                // Packing and epilogues around the tiles use AVX-512F,
+                // which every AMX CPU has.
+                if !self.avx512f {
+                    Err("the AMX kernel also needs AVX-512F, which the CPU (or the OS) does not provide")
+                } else if !self.amx_bf16 {
                     Err("the CPU does not report AMX-TILE and AMX-BF16")
                 } else if !self.amx_permitted {
                     Err("the OS refused AMX tile permission (arch_prctl ARCH_REQ_XCOMP_PERM)")
@@ -98,7 +102,7 @@ fn detect() -> CpuFeatures {
     } else {
         Kernel::F32Portable
     };
-    let bf16_kernel = if amx_permitted {
+    let bf16_kernel = if amx_permitted && avx512f {
         Kernel::Bf16Amx
     } else if avx512f {
         Kernel::Bf16Avx512

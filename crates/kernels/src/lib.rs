@@ -31,6 +31,7 @@
 //! # Ok::<(), mgdt_kernels::KernelError>(())
 //! ```
 
+mod activation;
 mod amx;
 mod avx512;
 mod bf16;
@@ -42,11 +43,30 @@ mod util;
 
 use std::fmt;
 
+pub use activation::{gelu_tanh, gelu_tanh_inplace};
 pub use bf16::{bf16_bits_to_f32, f32_to_bf16_bits, round_to_bf16};
 pub use cpu::{cpu_features, CpuFeatures};
 pub use pool::Pool;
 
 use scratch::AVec;
+
+/// TEMPORARY stats.
+#[doc(hidden)]
+pub fn __stats() -> [usize; 6] {
+    let mut r = [0; 6];
+    #[cfg(target_arch = "x86_64")]
+    for (i, v) in r.iter_mut().enumerate() {
+        *v = amx::STATS[i].swap(0, std::sync::atomic::Ordering::Relaxed);
+    }
+    r
+}
+
+/// TEMPORARY tuning knob (removed before hand-off).
+#[doc(hidden)]
+pub fn __knob(i: usize, v: usize) {
+    #[cfg(target_arch = "x86_64")]
+    amx::KNOBS[i].store(v, std::sync::atomic::Ordering::Relaxed);
+}
 
 /// The number format of a layer's weights and products.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -118,6 +138,22 @@ impl fmt::Display for Kernel {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.name())
     }
+}
+
+/// What happens to `x @ w + b` before it is stored
+/// ([`PackedLinear::forward_with`]). The sum `x @ w + b` is always formed
+/// first, exactly as [`Epilogue::Store`] stores it; the epilogue is then
+/// applied to that f32 value, so every kernel gives the numbers of
+/// `Store` followed by the same element-wise operation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Epilogue {
+    /// `out = x @ w + b`.
+    Store,
+    /// `out = gelu_tanh(x @ w + b)` ([`gelu_tanh`]).
+    Gelu,
+    /// `out = out + (x @ w + b)`: `out` holds the residual stream on entry
+    /// (the reference's `h + f(h)`).
+    AddTo,
 }
 
 /// Errors of this crate.
@@ -293,6 +329,32 @@ impl PackedLinear {
     /// If `x.len() != m * k` or `out.len() != m * n`, or when called from
     /// inside a job of `pool`.
     pub fn forward(&self, x: &[f32], m: usize, out: &mut [f32], pool: &Pool) {
+        self.forward_with(x, m, out, pool, Epilogue::Store);
+    }
+
+    /// As [`PackedLinear::forward`], with `epi` applied to `x @ w + b`
+    /// before it is stored: [`Epilogue::Store`] is `forward`,
+    /// [`Epilogue::Gelu`] stores `gelu_tanh(x @ w + b)`, [`Epilogue::AddTo`]
+    /// stores `out + (x @ w + b)` (so `out` must hold the residual on entry).
+    ///
+    /// Results are bitwise identical for every thread count of `pool`, and
+    /// equal `forward` followed by the element-wise operation.
+    ///
+    /// # Panics
+    /// As [`PackedLinear::forward`].
+    ///
+    /// ```
+    /// use mgdt_kernels::{gelu_tanh, Epilogue, PackedLinear, Pool, Precision};
+    /// let layer = PackedLinear::new(&[2.0, -1.0], Some(&[0.25, 0.5]), 1, 2, Precision::F32);
+    /// let pool = Pool::new(1)?;
+    /// let mut h = [10.0f32, 20.0];
+    /// layer.forward_with(&[1.0], 1, &mut h, &pool, Epilogue::AddTo);
+    /// assert_eq!(h, [12.25, 19.5]);
+    /// layer.forward_with(&[1.0], 1, &mut h, &pool, Epilogue::Gelu);
+    /// assert_eq!(h, [gelu_tanh(2.25), gelu_tanh(-0.5)]);
+    /// # Ok::<(), mgdt_kernels::KernelError>(())
+    /// ```
+    pub fn forward_with(&self, x: &[f32], m: usize, out: &mut [f32], pool: &Pool, epi: Epilogue) {
         let (k, n) = (self.k, self.n);
         assert_eq!(
             x.len(),
@@ -315,14 +377,13 @@ impl PackedLinear {
             #[cfg(target_arch = "x86_64")]
             (Weights::Avx512(p), kernel) => {
                 let round = kernel == Kernel::Bf16Avx512;
-                avx512::forward(p, &self.bias, k, n, x, m, out, pool, round)
+                avx512::forward(p, &self.bias, k, n, x, m, out, pool, round, epi)
             }
             #[cfg(target_arch = "x86_64")]
-            (Weights::Amx(p), _) => amx::forward(p, &self.bias, k, n, x, m, out, pool),
+            (Weights::Amx(p), _) => amx::forward(p, &self.bias, k, n, x, m, out, pool, epi),
             (Weights::RowMajor(w), kernel) => {
-                let bias = self.has_bias.then(|| &self.bias[..n]);
                 let round = kernel == Kernel::Bf16Portable;
-                portable::forward(w, bias, k, n, x, m, out, pool, round)
+                portable::forward(w, &self.bias[..n], k, n, x, m, out, pool, round, epi)
             }
             #[cfg(not(target_arch = "x86_64"))]
             _ => unreachable!("x86 kernels are never selected on this architecture"),

@@ -4,6 +4,12 @@
 //!
 //! 4 KiB alignment keeps every AMX tile (1-2 KiB) and every 64-byte vector
 //! load inside one page and one cache line.
+//!
+//! Buffers of 2 MiB and more (the packed weights: 393 MB per 200M model in
+//! bf16) are mapped directly on Linux, 2 MiB aligned, with
+//! `madvise(MADV_HUGEPAGE)`: streaming the weights with 4 KiB pages costs a
+//! TLB miss (and a page walk in the middle of the prefetch stream) every
+//! 4 KiB, since the weights are ~100x larger than the TLB's reach.
 
 use std::alloc::{alloc_zeroed, dealloc, handle_alloc_error, Layout};
 use std::ptr::NonNull;
@@ -14,7 +20,14 @@ const ALIGN: usize = 4096;
 pub(crate) struct AVec<T: Copy> {
     ptr: NonNull<T>,
     len: usize,
+    /// `(base, bytes)` of the mapping when the buffer was mapped with
+    /// `mmap` (huge pages) instead of the global allocator.
+    mapping: Option<(usize, usize)>,
 }
+
+/// Buffers at least this large get their own huge-page mapping.
+#[cfg(target_os = "linux")]
+const HUGE: usize = 2 << 20;
 
 // SAFETY: AVec owns its allocation like a Vec<T> of plain numbers.
 unsafe impl<T: Copy + Send> Send for AVec<T> {}
@@ -24,13 +37,55 @@ impl<T: Copy> AVec<T> {
     /// `len` zeros (all-zero bits are 0.0 for f32 and 0 for u16).
     pub(crate) fn zeroed(len: usize) -> AVec<T> {
         let bytes = len.max(1) * std::mem::size_of::<T>();
+        #[cfg(target_os = "linux")]
+        if bytes >= HUGE {
+            if let Some(v) = Self::mapped(len, bytes) {
+                return v;
+            }
+        }
         let layout = Layout::from_size_align(bytes, ALIGN).expect("buffer size overflows");
         // SAFETY: layout has non-zero size.
         let raw = unsafe { alloc_zeroed(layout) };
         let Some(ptr) = NonNull::new(raw as *mut T) else {
             handle_alloc_error(layout)
         };
-        AVec { ptr, len }
+        AVec {
+            ptr,
+            len,
+            mapping: None,
+        }
+    }
+
+    /// A fresh anonymous mapping (zero filled by the OS), 2 MiB aligned and
+    /// advised for transparent huge pages; `None` if the OS refuses, and
+    /// the caller falls back to the allocator.
+    #[cfg(target_os = "linux")]
+    fn mapped(len: usize, bytes: usize) -> Option<AVec<T>> {
+        let total = bytes.checked_add(HUGE)?;
+        // SAFETY: a private anonymous mapping of `total` bytes; the result
+        // is checked before use.
+        let base = unsafe {
+            libc::mmap(
+                std::ptr::null_mut(),
+                total,
+                libc::PROT_READ | libc::PROT_WRITE,
+                libc::MAP_PRIVATE | libc::MAP_ANONYMOUS,
+                -1,
+                0,
+            )
+        };
+        if base == libc::MAP_FAILED {
+            return None;
+        }
+        let start = (base as usize).next_multiple_of(HUGE);
+        // SAFETY: [start, start + bytes) lies inside the mapping. The
+        // advice is best effort: without huge pages the buffer still works.
+        unsafe { libc::madvise(start as *mut libc::c_void, bytes, libc::MADV_HUGEPAGE) };
+        Some(AVec {
+            ptr: NonNull::new(start as *mut T)?,
+            len,
+            mapping: Some((base as usize, total)),
+        })
     }
 
     pub(crate) fn as_mut_slice(&mut self) -> &mut [T] {
@@ -53,6 +108,16 @@ impl<T: Copy> AVec<T> {
 
 impl<T: Copy> Drop for AVec<T> {
     fn drop(&mut self) {
+        if let Some((base, total)) = self.mapping {
+            // SAFETY: the mapping made in `mapped`, unmapped once.
+            #[cfg(target_os = "linux")]
+            unsafe {
+                libc::munmap(base as *mut libc::c_void, total)
+            };
+            #[cfg(not(target_os = "linux"))]
+            let _ = (base, total);
+            return;
+        }
         let bytes = self.len.max(1) * std::mem::size_of::<T>();
         let layout = Layout::from_size_align(bytes, ALIGN).expect("checked at allocation");
         // SAFETY: allocated in `zeroed` with this layout.

@@ -12,7 +12,10 @@
 
 use std::sync::OnceLock;
 
-use mgdt_kernels::{cpu_features, round_to_bf16, Kernel, KernelError, PackedLinear, Pool};
+use mgdt_kernels::{
+    cpu_features, gelu_tanh, gelu_tanh_inplace, round_to_bf16, Epilogue, Kernel, KernelError,
+    PackedLinear, Pool, Precision,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -218,7 +221,7 @@ fn default_kernels_are_the_best_available() {
         Kernel::F32Portable
     };
     assert_eq!(f.f32_kernel, expect_f32);
-    let expect_bf16 = if f.amx_bf16 && f.amx_permitted {
+    let expect_bf16 = if f.amx_bf16 && f.amx_permitted && f.avx512f {
         Kernel::Bf16Amx
     } else if f.avx512f {
         Kernel::Bf16Avx512
@@ -340,5 +343,160 @@ fn unsupported_kernel_is_a_typed_error() {
                 l.map(|_| ())
             ),
         }
+    }
+}
+
+fn gelu_f64(x: f64) -> f64 {
+    let u = (2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x);
+    0.5 * x * (1.0 + u.tanh())
+}
+
+/// A residual stream for AddTo: large values (as the model's `h`), so a
+/// missing, doubled or early-rounded add shows.
+fn residual(len: usize) -> Vec<f32> {
+    (0..len)
+        .map(|i| 8.0 * ((i * 7919 % 1000) as f32 / 1000.0 - 0.5))
+        .collect()
+}
+
+/// Every kernel, every epilogue: GELU and AddTo must equal Store followed by
+/// the element-wise operation bit for bit (the sum is formed first, then
+/// finished), and stay within the kernel's bound of the f64 reference.
+fn check_epilogues(kernel: Kernel) -> bool {
+    let pool = pool(2);
+    for case in cases() {
+        let Ok(l) = layer(case, kernel) else {
+            eprintln!("SKIPPED {kernel} epilogues: not available here");
+            return false;
+        };
+        let len = case.m * case.n;
+        let shape = format!("{kernel} m={} k={} n={}", case.m, case.k, case.n);
+        let mut stored = vec![f32::NAN; len];
+        l.forward_with(&case.x, case.m, &mut stored, &pool, Epilogue::Store);
+        let mut plain = vec![f32::NAN; len];
+        l.forward(&case.x, case.m, &mut plain, &pool);
+        assert!(
+            stored
+                .iter()
+                .zip(&plain)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{shape}: forward_with(Store) differs from forward"
+        );
+        let reference = if kernel.precision() == Precision::F32 {
+            &case.exact
+        } else {
+            &case.rounded
+        };
+        let scale = reference.iter().fold(1e-30f64, |a, &v| a.max(v.abs()));
+
+        let mut gelu = vec![f32::NAN; len];
+        l.forward_with(&case.x, case.m, &mut gelu, &pool, Epilogue::Gelu);
+        for (i, (&g, &s)) in gelu.iter().zip(&stored).enumerate() {
+            assert_eq!(
+                g.to_bits(),
+                gelu_tanh(s).to_bits(),
+                "{shape}: Gelu[{i}] = {g} but gelu_tanh(Store) = {}",
+                gelu_tanh(s)
+            );
+            let want = gelu_f64(reference[i]);
+            // |gelu'| <= 1.13, plus the GELU's own 1e-6.
+            assert!(
+                (g as f64 - want).abs() <= 1.2 * 1e-5 * scale + 1e-6,
+                "{shape}: Gelu[{i}] = {g} vs f64 {want}"
+            );
+        }
+
+        let resid = residual(len);
+        let mut add = resid.clone();
+        l.forward_with(&case.x, case.m, &mut add, &pool, Epilogue::AddTo);
+        for (i, (&a, (&r, &s))) in add.iter().zip(resid.iter().zip(&stored)).enumerate() {
+            assert_eq!(
+                a.to_bits(),
+                (r + s).to_bits(),
+                "{shape}: AddTo[{i}] = {a} but residual + Store = {}",
+                r + s
+            );
+            let want = r as f64 + reference[i];
+            assert!(
+                (a as f64 - want).abs() <= 1e-5 * scale + 8.0 * f32::EPSILON as f64,
+                "{shape}: AddTo[{i}] = {a} vs f64 {want}"
+            );
+        }
+    }
+    true
+}
+
+#[test]
+fn epilogues_portable() {
+    assert!(check_epilogues(Kernel::F32Portable));
+    assert!(check_epilogues(Kernel::Bf16Portable));
+}
+
+#[test]
+fn epilogues_avx512() {
+    check_epilogues(Kernel::F32Avx512);
+    check_epilogues(Kernel::Bf16Avx512);
+}
+
+#[test]
+fn epilogues_amx() {
+    if !check_epilogues(Kernel::Bf16Amx) {
+        eprintln!(
+            "SKIPPED bf16 AMX epilogue test: this CPU/OS has no usable AMX ({})",
+            cpu_features()
+        );
+    }
+}
+
+/// GELU and AddTo keep the thread-count independence of Store.
+#[test]
+fn epilogues_do_not_depend_on_thread_count() {
+    let pools = [pool(1), pool(2), pool(3)];
+    let case = cases()
+        .iter()
+        .find(|c| c.k == 1280 && c.n == 3840)
+        .expect("case k=1280 n=3840");
+    for kernel in Kernel::ALL {
+        let Ok(l) = layer(case, kernel) else { continue };
+        for epi in [Epilogue::Gelu, Epilogue::AddTo] {
+            let outs: Vec<Vec<f32>> = pools
+                .iter()
+                .map(|p| {
+                    let mut out = residual(case.m * case.n);
+                    l.forward_with(&case.x, case.m, &mut out, p, epi);
+                    out
+                })
+                .collect();
+            for o in &outs[1..] {
+                assert!(
+                    o.iter()
+                        .zip(&outs[0])
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{kernel} {epi:?}: thread counts differ"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn gelu_inplace_matches_f64_formula() {
+    let pool = pool(2);
+    let mut v: Vec<f32> = (0..300_001)
+        .map(|i| (i as f32 - 150_000.0) * 1e-4)
+        .collect();
+    let x = v.clone();
+    gelu_tanh_inplace(&mut v, &pool);
+    for (&g, &x) in v.iter().zip(&x) {
+        let want = gelu_f64(x as f64);
+        assert!(
+            (g as f64 - want).abs() < 1e-6,
+            "gelu_tanh_inplace({x}) = {g}, f64 formula {want}"
+        );
+        assert_eq!(
+            g.to_bits(),
+            gelu_tanh(x).to_bits(),
+            "inplace vs scalar at {x}"
+        );
     }
 }

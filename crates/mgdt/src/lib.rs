@@ -22,11 +22,12 @@
 //! # Ok::<(), mgdt::Error>(())
 //! ```
 
-pub mod activation;
 pub mod config;
 pub mod error;
 pub mod model;
+mod ops;
 pub mod policy;
+mod sliced;
 pub mod weights;
 
 pub use config::Config;

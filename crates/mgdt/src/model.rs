@@ -4,6 +4,7 @@
 use std::sync::Arc;
 
 use candle_core::{Device, Tensor, D};
+pub use mgdt_kernels::Epilogue;
 pub use mgdt_kernels::Precision;
 use mgdt_kernels::{PackedLinear, Pool};
 
@@ -103,6 +104,48 @@ impl Linear {
         Ok(y.reshape(out)?)
     }
 
+    /// `out[m, out] = x[m, in] @ w + b` on plain row-major slices: the packed
+    /// kernel where the layer is packed, else candle's matmul.
+    pub fn forward_rows(&self, x: &[f32], m: usize, out: &mut [f32]) -> Result<()> {
+        self.forward_rows_with(x, m, out, Epilogue::Store)
+    }
+
+    /// [`Self::forward_rows`], then `epi` on the way out: the GELU, or an add
+    /// into `out` (the residual stream), without another pass over `out`.
+    pub fn forward_rows_with(
+        &self,
+        x: &[f32],
+        m: usize,
+        out: &mut [f32],
+        epi: Epilogue,
+    ) -> Result<()> {
+        if let Some(p) = &self.packed {
+            p.linear.forward_with(x, m, out, &p.pool, epi);
+            return Ok(());
+        }
+        let (k, n) = self.w.dims2()?;
+        let y: Vec<f32> = Tensor::from_slice(x, (m, k), &Device::Cpu)?
+            .matmul(&self.w)?
+            .broadcast_add(&self.b)?
+            .flatten_all()?
+            .to_vec1()?;
+        let out = &mut out[..m * n];
+        match epi {
+            Epilogue::Store => out.copy_from_slice(&y),
+            Epilogue::Gelu => {
+                for (o, v) in out.iter_mut().zip(y) {
+                    *o = mgdt_kernels::gelu_tanh(v);
+                }
+            }
+            Epilogue::AddTo => {
+                for (o, v) in out.iter_mut().zip(y) {
+                    *o += v;
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// The packed kernel's output as a plain vector, with its shape.
     fn forward_packed(&self, x: &Tensor, p: &Packed) -> Result<(Vec<usize>, Vec<f32>)> {
         let mut dims = x.dims().to_vec();
@@ -136,13 +179,20 @@ impl Linear {
 pub struct LayerNorm {
     scale: Tensor,
     offset: Tensor,
+    /// The same numbers as plain vectors, for the packed passes.
+    pub(crate) scale_v: Vec<f32>,
+    pub(crate) offset_v: Vec<f32>,
 }
 
 impl LayerNorm {
     fn load(weights: &Weights, module: &str) -> Result<Self> {
+        let scale = weights.get(&format!("{module}/scale"))?.clone();
+        let offset = weights.get(&format!("{module}/offset"))?.clone();
         Ok(Self {
-            scale: weights.get(&format!("{module}/scale"))?.clone(),
-            offset: weights.get(&format!("{module}/offset"))?.clone(),
+            scale_v: scale.to_vec1()?,
+            offset_v: offset.to_vec1()?,
+            scale,
+            offset,
         })
     }
 
@@ -176,6 +226,9 @@ pub struct Attention {
     key: Linear,
     value: Linear,
     linear: Linear,
+    /// Packed backends: `key` and `value` as one layer `[in, 2 * attn]`
+    /// (keys in the first half), so both come from one pass over the input.
+    kv: Option<Packed>,
     num_heads: usize,
     key_size: usize,
 }
@@ -187,6 +240,7 @@ impl Attention {
             key: Linear::load(weights, &format!("{module}/key"))?,
             value: Linear::load(weights, &format!("{module}/value"))?,
             linear: Linear::load(weights, &format!("{module}/linear"))?,
+            kv: None,
             num_heads: c.num_heads,
             key_size: c.key_size,
         })
@@ -199,13 +253,54 @@ impl Attention {
             .contiguous()?)
     }
 
+    fn pack(&mut self, precision: Precision, pool: &Arc<Pool>) -> Result<()> {
+        self.query.pack(precision, pool)?;
+        self.linear.pack(precision, pool)?;
+        let (k, n) = self.key.w.dims2()?;
+        let (wk, wv): (Vec<f32>, Vec<f32>) = (
+            self.key.w.flatten_all()?.to_vec1()?,
+            self.value.w.flatten_all()?.to_vec1()?,
+        );
+        let mut w = Vec::with_capacity(2 * k * n);
+        for r in 0..k {
+            w.extend_from_slice(&wk[r * n..(r + 1) * n]);
+            w.extend_from_slice(&wv[r * n..(r + 1) * n]);
+        }
+        let mut b: Vec<f32> = self.key.b.to_vec1()?;
+        b.extend(self.value.b.to_vec1::<f32>()?);
+        self.kv = Some(Packed {
+            linear: Arc::new(PackedLinear::new(&w, Some(&b), k, 2 * n, precision)),
+            pool: pool.clone(),
+        });
+        Ok(())
+    }
+
+    /// The fused key-value layer of the packed backends.
+    pub(crate) fn packed_kv(&self) -> Option<&PackedLinear> {
+        self.kv.as_ref().map(|p| &*p.linear)
+    }
+
+    /// Keys and values of `x` `[B, N, d]`, each `[B, N, attn]`.
+    fn key_value(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let Some(p) = &self.kv else {
+            return Ok((self.key.forward(x)?, self.value.forward(x)?));
+        };
+        let (b, n, _) = x.dims3()?;
+        let a = p.linear.n() / 2;
+        let xs: Vec<f32> = x.flatten_all()?.to_vec1()?;
+        let mut out = vec![0f32; b * n * 2 * a];
+        p.linear.forward(&xs, b * n, &mut out, &p.pool);
+        let kv = Tensor::from_vec(out, (b, n, 2 * a), &Device::Cpu)?;
+        Ok((kv.narrow(2, 0, a)?, kv.narrow(2, a, a)?))
+    }
+
     /// Self-attention of `x` `[B, N, d]` under `allowed` `[N, N]` (1 where a
     /// query may see a key, 0 elsewhere).
     pub fn forward(&self, x: &Tensor, allowed: &Tensor, masked_fill: &Tensor) -> Result<Tensor> {
         let (b, n, _) = x.dims3()?;
         let q = self.heads(&self.query.forward(x)?)?;
-        let k = self.heads(&self.key.forward(x)?)?;
-        let v = self.heads(&self.value.forward(x)?)?;
+        let (k, v) = self.key_value(x)?;
+        let (k, v) = (self.heads(&k)?, self.heads(&v)?);
         let logits = (q.matmul(&k.t()?.contiguous()?)? / (self.key_size as f64).sqrt())?;
         // Where the mask is off the logit is *set* to MASK_VALUE, as the reference does.
         let logits = logits.broadcast_mul(allowed)?.broadcast_add(masked_fill)?;
@@ -246,7 +341,7 @@ impl Mlp {
             None => self.linear.forward(x)?.gelu()?,
             Some(p) => {
                 let (dims, mut v) = self.linear.forward_packed(x, p)?;
-                crate::activation::gelu_tanh_inplace(&mut v, p.pool.threads());
+                mgdt_kernels::gelu_tanh_inplace(&mut v, &p.pool);
                 Tensor::from_vec(v, dims, &Device::Cpu)?
             }
         };
@@ -300,36 +395,54 @@ pub struct Embeddings {
     /// The 14 x 14 stride-14 patch convolution as a matmul over flattened
     /// `[kh, kw, in]` patches.
     image_emb: Linear,
-    image_pos_enc: Tensor,
-    ret_embed: Tensor,
-    act_embed: Tensor,
-    rew_embed: Option<Tensor>,
     positional_embeddings: Tensor,
+    /// Plain copies of the tables above, for building token rows directly.
+    tables: EmbeddingTables,
+}
+
+/// The embedding tables as plain row-major vectors.
+#[derive(Debug, Clone)]
+struct EmbeddingTables {
+    image_pos_enc: Vec<f32>,
+    ret: Vec<f32>,
+    act: Vec<f32>,
+    rew: Option<Vec<f32>>,
+    positional: Vec<f32>,
 }
 
 impl Embeddings {
     fn load(weights: &Weights, c: &Config) -> Result<Self> {
         let patch_in = c.patch_size * c.patch_size * c.image_channels;
         let conv = weights.get(&format!("{EMBED}/image_emb/w"))?;
+        let image_pos_enc = weights
+            .get(&format!("{ROOT}/image_pos_enc"))?
+            .reshape((c.num_patches(), c.d_model))?;
+        let ret_embed = weights.get(&format!("{EMBED}/embed/embeddings"))?.clone();
+        let act_embed = weights.get(&format!("{EMBED}/embed_1/embeddings"))?.clone();
+        let rew_embed = if c.predict_reward {
+            Some(weights.get(&format!("{EMBED}/embed_2/embeddings"))?.clone())
+        } else {
+            None
+        };
+        let positional_embeddings = weights
+            .get(&format!("{ROOT}/positional_embeddings"))?
+            .clone();
+        let flat = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1()?) };
+        let tables = EmbeddingTables {
+            image_pos_enc: flat(&image_pos_enc)?,
+            ret: flat(&ret_embed)?,
+            act: flat(&act_embed)?,
+            rew: rew_embed.as_ref().map(flat).transpose()?,
+            positional: flat(&positional_embeddings)?,
+        };
         Ok(Self {
             image_emb: Linear {
                 w: conv.reshape((patch_in, c.d_model))?,
                 b: weights.get(&format!("{EMBED}/image_emb/b"))?.clone(),
                 packed: None,
             },
-            image_pos_enc: weights
-                .get(&format!("{ROOT}/image_pos_enc"))?
-                .reshape((c.num_patches(), c.d_model))?,
-            ret_embed: weights.get(&format!("{EMBED}/embed/embeddings"))?.clone(),
-            act_embed: weights.get(&format!("{EMBED}/embed_1/embeddings"))?.clone(),
-            rew_embed: if c.predict_reward {
-                Some(weights.get(&format!("{EMBED}/embed_2/embeddings"))?.clone())
-            } else {
-                None
-            },
-            positional_embeddings: weights
-                .get(&format!("{ROOT}/positional_embeddings"))?
-                .clone(),
+            positional_embeddings,
+            tables,
         })
     }
 
@@ -396,6 +509,10 @@ pub struct MultiGameDecisionTransformer {
     /// `[N, N]`, MASK_VALUE where `allowed` is 0, else 0.
     masked_fill: Tensor,
     backend: MatmulBackend,
+    /// The kernels' worker threads (packed backends only).
+    pool: Option<Arc<Pool>>,
+    /// Reused buffers of the packed policy passes.
+    workspace: Arc<std::sync::Mutex<crate::sliced::Workspace>>,
 }
 
 impl MultiGameDecisionTransformer {
@@ -410,6 +527,13 @@ impl MultiGameDecisionTransformer {
     pub fn with_backend(weights: &Weights, backend: MatmulBackend) -> Result<Self> {
         let mut model = Self::build(weights)?;
         if let MatmulBackend::Packed { precision, threads } = backend {
+            let ks = model.config.key_size;
+            if ks > crate::ops::MAX_KS {
+                return Err(Error::Config(format!(
+                    "the packed backends support key_size up to {}, the model has {ks}",
+                    crate::ops::MAX_KS
+                )));
+            }
             let pool = match threads {
                 0 => Pool::with_default_threads(),
                 t => Pool::new(t),
@@ -418,17 +542,11 @@ impl MultiGameDecisionTransformer {
             let pool = Arc::new(pool);
             model.embed.image_emb.pack(precision, &pool)?;
             for block in &mut model.blocks {
-                for l in [
-                    &mut block.attn.query,
-                    &mut block.attn.key,
-                    &mut block.attn.value,
-                    &mut block.attn.linear,
-                    &mut block.mlp.linear,
-                    &mut block.mlp.linear_1,
-                ] {
-                    l.pack(precision, &pool)?;
-                }
+                block.attn.pack(precision, &pool)?;
+                block.mlp.linear.pack(precision, &pool)?;
+                block.mlp.linear_1.pack(precision, &pool)?;
             }
+            model.pool = Some(pool.clone());
             model.ret_linear.pack(precision, &pool)?;
             model.act_linear.pack(precision, &pool)?;
             if let Some(r) = &mut model.rew_linear {
@@ -442,6 +560,16 @@ impl MultiGameDecisionTransformer {
     /// The backend the weight matmuls run on.
     pub fn backend(&self) -> MatmulBackend {
         self.backend
+    }
+
+    /// The kernel pool of a packed backend.
+    pub(crate) fn pool(&self) -> Option<&Arc<Pool>> {
+        self.pool.as_ref()
+    }
+
+    /// The packed passes' reusable buffers.
+    pub(crate) fn workspace(&self) -> &std::sync::Mutex<crate::sliced::Workspace> {
+        &self.workspace
     }
 
     fn build(weights: &Weights) -> Result<Self> {
@@ -478,6 +606,8 @@ impl MultiGameDecisionTransformer {
             allowed,
             masked_fill,
             backend: MatmulBackend::Candle,
+            pool: None,
+            workspace: Default::default(),
             config: c,
         })
     }
@@ -566,95 +696,100 @@ impl MultiGameDecisionTransformer {
         tokens: Option<&Inputs<'_>>,
         slots: &[usize],
     ) -> Result<Tensor> {
+        let d = self.config.d_model;
+        let mut out = vec![0f32; batch * slots.len() * d];
+        let mut scratch = (Vec::new(), Vec::new());
+        let rows = RowLayout {
+            per_window: slots.len(),
+            offset: 0,
+        };
+        self.embed_rows(
+            batch,
+            frames,
+            t_first,
+            tokens,
+            slots,
+            &mut out,
+            rows,
+            &mut scratch,
+        )?;
+        Ok(Tensor::from_vec(
+            out,
+            (batch, slots.len(), d),
+            &Device::Cpu,
+        )?)
+    }
+
+    /// Writes the embedded token rows of `slots` (see [`Self::embed_slots`])
+    /// into `out`: window `w`'s `i`-th slot goes to row `w *
+    /// rows.per_window + rows.offset + i`. Position embeddings are added and
+    /// dropped return tokens are zero. `scratch` holds the patches and their
+    /// projections between calls.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn embed_rows(
+        &self,
+        batch: usize,
+        frames: &[u8],
+        t_first: usize,
+        tokens: Option<&Inputs<'_>>,
+        slots: &[usize],
+        out: &mut [f32],
+        rows: RowLayout,
+        scratch: &mut (Vec<f32>, Vec<f32>),
+    ) -> Result<()> {
         let c = &self.config;
         let (t, d, p, tps) = (c.window, c.d_model, c.num_patches(), c.tokens_per_step());
+        let tab = &self.embed.tables;
         let nt = frames.len() / (batch * c.frame_len());
-        let mut sources = Vec::new();
+        let (patches, projected) = scratch;
         if nt > 0 {
-            let patches = Tensor::from_vec(
-                extract_patches(c, frames),
-                (
-                    batch * nt * p,
-                    c.patch_size * c.patch_size * c.image_channels,
-                ),
-                &Device::Cpu,
-            )?;
-            sources.push(
-                self.embed
-                    .image_emb
-                    .forward(&patches)?
-                    .reshape((batch * nt, p, d))?
-                    .broadcast_add(&self.embed.image_pos_enc)?
-                    .reshape((batch, nt * p, d))?,
-            );
+            extract_patches(c, frames, patches);
+            let n = batch * nt * p;
+            grow(projected, n * d);
+            self.embed
+                .image_emb
+                .forward_rows(patches, n, &mut projected[..n * d])?;
         }
-        if let Some(x) = tokens {
-            let ids = |v: Vec<u32>| Tensor::from_vec(v, batch * t, &Device::Cpu);
-            let ret_ids = ids(x
-                .returns
-                .iter()
-                .map(|&r| c.return_token(r) as u32)
-                .collect())?;
-            let act_ids = ids(x.actions.iter().map(|&a| a as u32).collect())?;
-            sources.push(
-                self.embed
-                    .ret_embed
-                    .index_select(&ret_ids, 0)?
-                    .reshape((batch, t, d))?,
-            );
-            sources.push(
-                self.embed
-                    .act_embed
-                    .index_select(&act_ids, 0)?
-                    .reshape((batch, t, d))?,
-            );
-            if let Some(rew_embed) = &self.embed.rew_embed {
-                let rew_ids = ids(x
-                    .rewards
-                    .iter()
-                    .map(|&r| Config::reward_token(r) as u32)
-                    .collect())?;
-                sources.push(
-                    rew_embed
-                        .index_select(&rew_ids, 0)?
-                        .reshape((batch, t, d))?,
-                );
+        let keep = token_keep(c);
+        for w in 0..batch {
+            for (i, &s) in slots.iter().enumerate() {
+                let row = (w * rows.per_window + rows.offset + i) * d;
+                let dst = &mut out[row..row + d];
+                if !keep[s] {
+                    dst.fill(0.0);
+                    continue;
+                }
+                let (ts, j) = (s / tps, s % tps);
+                let pos = &tab.positional[s * d..(s + 1) * d];
+                if j < p {
+                    let src = ((w * nt + ts - t_first) * p + j) * d;
+                    let patch = &projected[src..src + d];
+                    let ipe = &tab.image_pos_enc[j * d..(j + 1) * d];
+                    for k in 0..d {
+                        dst[k] = (patch[k] + ipe[k]) + pos[k];
+                    }
+                    continue;
+                }
+                let x = tokens.ok_or_else(|| {
+                    Error::Config(format!("token slot {s} needs returns, actions and rewards"))
+                })?;
+                let (table, id) = match j - p {
+                    0 => (&tab.ret, c.return_token(x.returns[w * t + ts])),
+                    1 => (&tab.act, x.actions[w * t + ts] as usize),
+                    _ => (
+                        tab.rew
+                            .as_ref()
+                            .expect("reward slots exist only with predict_reward"),
+                        Config::reward_token(x.rewards[w * t + ts]),
+                    ),
+                };
+                let emb = &table[id * d..(id + 1) * d];
+                for k in 0..d {
+                    dst[k] = emb[k] + pos[k];
+                }
             }
         }
-        let source = Tensor::cat(&sources, 1)?;
-        let keep = token_keep(c);
-        let rows: Vec<u32> = slots
-            .iter()
-            .map(|&s| {
-                let (ts, j) = (s / tps, s % tps);
-                let row = if j < p {
-                    (ts - t_first) * p + j
-                } else {
-                    nt * p + (j - p) * t + ts
-                };
-                row as u32
-            })
-            .collect();
-        let n = slots.len();
-        let slot_ids =
-            Tensor::from_vec(slots.iter().map(|&s| s as u32).collect(), n, &Device::Cpu)?;
-        let keep_v = Tensor::from_vec(
-            slots
-                .iter()
-                .map(|&s| f32::from(u8::from(keep[s])))
-                .collect(),
-            (n, 1),
-            &Device::Cpu,
-        )?;
-        Ok(source
-            .index_select(&Tensor::from_vec(rows, n, &Device::Cpu)?, 1)?
-            .broadcast_add(
-                &self
-                    .embed
-                    .positional_embeddings
-                    .index_select(&slot_ids, 0)?,
-            )?
-            .broadcast_mul(&keep_v)?)
+        Ok(())
     }
 
     /// The return, action and (optional) reward heads.
@@ -724,8 +859,24 @@ pub fn attention_allowed(c: &Config) -> Vec<bool> {
     allowed
 }
 
-/// Flattens each frame into row-major patches of `[kh, kw, c]` values scaled by 1/255.
-fn extract_patches(c: &Config, observations: &[u8]) -> Vec<f32> {
+/// Grows `v` to at least `n` values (never shrinks: buffers are reused).
+pub(crate) fn grow(v: &mut Vec<f32>, n: usize) {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+}
+
+/// Where a segment's token rows go in a buffer shared by several segments:
+/// window `w`'s `i`-th row is `w * per_window + offset + i`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct RowLayout {
+    pub(crate) per_window: usize,
+    pub(crate) offset: usize,
+}
+
+/// Flattens each frame into row-major patches of `[kh, kw, c]` values
+/// scaled by 1/255, into `out` (cleared first).
+fn extract_patches(c: &Config, observations: &[u8], out: &mut Vec<f32>) {
     let (h, w, ch, ps) = (
         c.image_height,
         c.image_width,
@@ -733,7 +884,7 @@ fn extract_patches(c: &Config, observations: &[u8]) -> Vec<f32> {
         c.patch_size,
     );
     let (rows, cols) = (h / ps, w / ps);
-    let mut out = Vec::with_capacity(observations.len());
+    out.clear();
     for frame in observations.chunks_exact(c.frame_len()) {
         for pr in 0..rows {
             for pc in 0..cols {
@@ -748,5 +899,4 @@ fn extract_patches(c: &Config, observations: &[u8]) -> Vec<f32> {
             }
         }
     }
-    out
 }

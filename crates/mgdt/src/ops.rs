@@ -1,0 +1,816 @@
+//! The element-wise and attention arithmetic of the packed policy passes, on
+//! plain `f32` slices, run on the kernel [`Pool`].
+//!
+//! Why not candle here: in a 200M step these ops touch a few MB each, and
+//! candle runs each as a separate pass (LayerNorm alone is ~9) on its own
+//! thread pool, which competed with the kernel pool for the 2 cores; they
+//! were ~40% of the fast step. Each function here is one pass over its rows.
+//!
+//! Every loop is written once, `#[inline(always)]`, and instantiated twice:
+//! inside a `#[target_feature(enable = "avx512f,fma")]` wrapper (chosen at run
+//! time where the CPU has it) and plain. Both do the same IEEE operations in
+//! the same order, except that the AVX-512 build fuses `a + b * c` into one
+//! FMA; within one machine results never depend on the thread count.
+
+use mgdt_kernels::Pool;
+
+/// `exp(z)` for `z <= 0`, accurate to a few ulp; `z` below -87 gives exactly
+/// 0 (so masked attention logits weigh nothing, as with libm's `exp`).
+#[inline(always)]
+fn exp_nonpositive(z: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // Round to nearest without a libm call (valid for |x| < 2^22).
+    const MAGIC: f32 = 12_582_912.0;
+    let tiny = z < -87.0;
+    let z = z.max(-87.0);
+    let k = (z * LOG2E + MAGIC) - MAGIC;
+    let r = (z - k * LN2_HI) - k * LN2_LO;
+    // exp(r) on |r| <= ln2/2: Taylor to degree 7 (relative error < 2e-9).
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0
+                    + r * (1.0 / 24.0
+                        + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
+    let scale = f32::from_bits(((k as i32 + 127) as u32) << 23);
+    if tiny {
+        0.0
+    } else {
+        p * scale
+    }
+}
+
+/// A raw pointer that may cross into pool jobs; every user writes disjoint
+/// ranges (documented at each use).
+#[derive(Clone, Copy)]
+pub(crate) struct SyncPtr(*mut f32);
+
+// SAFETY: the pointee is plain f32 data; users write disjoint ranges.
+unsafe impl Send for SyncPtr {}
+unsafe impl Sync for SyncPtr {}
+
+impl SyncPtr {
+    pub(crate) fn new(v: &mut [f32]) -> Self {
+        SyncPtr(v.as_mut_ptr())
+    }
+    fn at(self, i: usize) -> *mut f32 {
+        // SAFETY: callers stay inside the slice the pointer came from.
+        unsafe { self.0.add(i) }
+    }
+}
+
+fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `a + b * c`, fused where the build has FMA.
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        b.mul_add(c, a)
+    } else {
+        a + b * c
+    }
+}
+
+/// Runs `f(lo, hi)` over `0..n` in chunks of `chunk` on the pool.
+fn par_chunks(pool: &Pool, n: usize, chunk: usize, f: impl Fn(usize, usize) + Sync) {
+    let parts = n.div_ceil(chunk.max(1));
+    if parts <= 1 {
+        f(0, n);
+        return;
+    }
+    pool.run(parts, |p| f(p * chunk, ((p + 1) * chunk).min(n)));
+}
+
+/// Lanes of the partial sums (one zmm of f32).
+const LANES: usize = 16;
+
+#[inline(always)]
+fn sum<const FMA: bool>(x: &[f32]) -> f32 {
+    let mut acc = [0f32; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for c in &mut chunks {
+        for l in 0..LANES {
+            acc[l] += c[l];
+        }
+    }
+    let mut s = chunks.remainder().iter().sum::<f32>();
+    for a in acc {
+        s += a;
+    }
+    s
+}
+
+#[inline(always)]
+fn sum_sq_dev<const FMA: bool>(x: &[f32], mean: f32) -> f32 {
+    let mut acc = [0f32; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for c in &mut chunks {
+        for l in 0..LANES {
+            let d = c[l] - mean;
+            acc[l] = madd::<FMA>(acc[l], d, d);
+        }
+    }
+    let mut s = 0f32;
+    for &v in chunks.remainder() {
+        let d = v - mean;
+        s = madd::<FMA>(s, d, d);
+    }
+    for a in acc {
+        s += a;
+    }
+    s
+}
+
+/// `hk.LayerNorm` of one row: `(x - mean) * (scale / sqrt(var + eps)) + offset`.
+#[inline(always)]
+fn layer_norm_row<const FMA: bool>(x: &[f32], scale: &[f32], offset: &[f32], out: &mut [f32]) {
+    let d = x.len() as f32;
+    let mean = sum::<FMA>(x) / d;
+    let var = sum_sq_dev::<FMA>(x, mean) / d;
+    let inv = 1.0 / (var + crate::model::LAYER_NORM_EPS as f32).sqrt();
+    for i in 0..x.len() {
+        out[i] = madd::<FMA>(offset[i], (x[i] - mean) * inv, scale[i]);
+    }
+}
+
+#[inline(always)]
+fn layer_norm_rows<const FMA: bool>(
+    x: &[f32],
+    scale: &[f32],
+    offset: &[f32],
+    out: &mut [f32],
+    lo: usize,
+    hi: usize,
+) {
+    let d = scale.len();
+    for r in lo..hi {
+        layer_norm_row::<FMA>(
+            &x[r * d..(r + 1) * d],
+            scale,
+            offset,
+            &mut out[(r - lo) * d..(r - lo + 1) * d],
+        );
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn layer_norm_rows_avx512(
+    x: &[f32],
+    scale: &[f32],
+    offset: &[f32],
+    out: &mut [f32],
+    lo: usize,
+    hi: usize,
+) {
+    layer_norm_rows::<true>(x, scale, offset, out, lo, hi)
+}
+
+/// LayerNorm over rows of `x` (`[rows, d]`, `d = scale.len()`) into `out`.
+pub(crate) fn layer_norm(pool: &Pool, x: &[f32], scale: &[f32], offset: &[f32], out: &mut [f32]) {
+    let d = scale.len();
+    assert_eq!(x.len(), out.len(), "layer_norm: input and output sizes");
+    let rows = x.len() / d;
+    let fast = has_avx512();
+    let outp = SyncPtr::new(out);
+    par_chunks(pool, rows, 16, |lo, hi| {
+        // SAFETY: rows lo..hi of `out` belong to this chunk alone.
+        let out = unsafe { std::slice::from_raw_parts_mut(outp.at(lo * d), (hi - lo) * d) };
+        #[cfg(target_arch = "x86_64")]
+        if fast {
+            // SAFETY: the CPU has AVX-512F and FMA (checked above).
+            unsafe { layer_norm_rows_avx512(x, scale, offset, out, lo, hi) };
+            return;
+        }
+        let _ = fast;
+        layer_norm_rows::<false>(x, scale, offset, out, lo, hi);
+    });
+}
+
+/// Where one head's keys (or values) are: up to two runs of rows (the cached
+/// prefix, then the segment's own rows), each `rows` rows at `stride` floats,
+/// the head's `key_size` values starting at the pointer.
+#[derive(Clone, Copy)]
+pub(crate) struct Rows {
+    pub(crate) ptr: *const f32,
+    pub(crate) rows: usize,
+    pub(crate) stride: usize,
+}
+
+impl Rows {
+    pub(crate) const EMPTY: Rows = Rows {
+        ptr: std::ptr::null(),
+        rows: 0,
+        stride: 0,
+    };
+}
+
+/// The key rows of one segment: `prefix` then `own`.
+#[derive(Clone, Copy)]
+pub(crate) struct KeyRows {
+    pub(crate) prefix: Rows,
+    pub(crate) own: Rows,
+}
+
+impl KeyRows {
+    fn len(&self) -> usize {
+        self.prefix.rows + self.own.rows
+    }
+    /// Row `j` (prefix first).
+    ///
+    /// # Safety
+    /// `j < self.len()` and the runs are valid for reads of `key_size` values.
+    #[inline(always)]
+    pub(crate) unsafe fn row(&self, j: usize, key_size: usize) -> &[f32] {
+        let (r, j) = if j < self.prefix.rows {
+            (self.prefix, j)
+        } else {
+            (self.own, j - self.prefix.rows)
+        };
+        std::slice::from_raw_parts(r.ptr.add(j * r.stride), key_size)
+    }
+}
+
+/// Which keys each query of a segment may see: `len[q]` is one past the last
+/// allowed key (keys past it are all masked), `masked[q]` the masked keys
+/// before it (in the policy passes there are none, but the mask is general).
+#[derive(Debug, Clone)]
+pub(crate) struct SegmentMask {
+    pub(crate) len: Vec<usize>,
+    pub(crate) masked: Vec<Vec<u32>>,
+}
+
+thread_local! {
+    /// Per-thread scratch of the attention: the head's keys transposed and
+    /// one query's logits. Grows to the largest segment, then stays.
+    static ATTN_SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// One head of one segment: for the `n`-th query `qi` of `queries` (indices
+/// into the mask's rows), `out(n) = softmax(mask_qi(q(n) k^T / sqrt(key_size))) v`.
+///
+/// `q_ptr(n)` and `out_ptr(n)` point at the `n`-th query's `key_size` values.
+/// `KS` is the key size when known at compile time (64, the released
+/// model's), so the head's vectors live in registers; 0 means "read
+/// `key_size`". `ACC` (`KS`, or [`MAX_KS`] with `KS = 0`) sizes the
+/// accumulators.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn attend_head<const FMA: bool, const KS: usize, const ACC: usize>(
+    key_size: usize,
+    keys: KeyRows,
+    values: KeyRows,
+    mask: &SegmentMask,
+    queries: std::ops::Range<usize>,
+    q_ptr: &dyn Fn(usize) -> *const f32,
+    out_ptr: &dyn Fn(usize) -> *mut f32,
+    kt: &mut Vec<f32>,
+    s: &mut Vec<f32>,
+) {
+    let key_size = if KS > 0 { KS } else { key_size };
+    let nk = keys.len();
+    let nkp = nk.div_ceil(LANES) * LANES;
+    if kt.len() < key_size * nkp {
+        kt.resize(key_size * nkp, 0.0);
+    }
+    if s.len() < QB * nkp {
+        s.resize(QB * nkp, 0.0);
+    }
+    // Keys transposed, `[key_size][nkp]`, so the logits of 16 keys are one
+    // vector accumulated over the head's dimensions.
+    for j in 0..nk {
+        let k = keys.row(j, key_size);
+        for (d, &v) in k.iter().enumerate() {
+            *kt.get_unchecked_mut(d * nkp + j) = v;
+        }
+    }
+    for d in 0..key_size {
+        kt[d * nkp + nk..d * nkp + nkp].fill(0.0);
+    }
+    let scale = (key_size as f32).sqrt();
+    let mask_value = crate::model::MASK_VALUE as f32;
+    // Queries in blocks of QB: each key and value vector loaded feeds QB
+    // FMA chains instead of one.
+    for (block, q0) in queries.clone().step_by(QB).enumerate() {
+        let nq = QB.min(queries.end - q0);
+        let qis: [usize; QB] = std::array::from_fn(|b| q0 + b);
+        let lens: [usize; QB] = std::array::from_fn(|b| if b < nq { mask.len[qis[b]] } else { 0 });
+        let len = lens.iter().copied().max().unwrap_or(0);
+        let lenp = len.div_ceil(LANES) * LANES;
+        let qs: [&[f32]; QB] = std::array::from_fn(|b| {
+            std::slice::from_raw_parts(q_ptr(block * QB + b.min(nq - 1)), key_size)
+        });
+        // Logits of 16 keys per vector, for QB queries at once.
+        #[cfg(target_arch = "x86_64")]
+        if FMA && key_size % LANES == 0 {
+            let qp: [*const f32; QB] = std::array::from_fn(|b| qs[b].as_ptr());
+            x86::logits(kt.as_ptr(), nkp, lenp, &qp, key_size, scale, s.as_mut_ptr());
+        } else {
+            logits_portable::<FMA>(kt, nkp, lenp, &qs, key_size, scale, s);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        logits_portable::<FMA>(kt, nkp, lenp, &qs, key_size, scale, s);
+        // Per query: as the reference, masked logits are set to MASK_VALUE
+        // (not -inf); keys past the query's `len` are all masked, and so are
+        // the padding lanes, so their weights below are exactly 0.
+        let mut totals = [0f32; QB];
+        for b in 0..nq {
+            let sv = &mut s[b * nkp..b * nkp + lenp];
+            for &j in &mask.masked[qis[b]] {
+                sv[j as usize] = mask_value;
+            }
+            sv[lens[b]..].fill(mask_value);
+            let mut mx = [f32::NEG_INFINITY; LANES];
+            for c in sv.chunks_exact(LANES) {
+                for l in 0..LANES {
+                    mx[l] = if c[l] > mx[l] { c[l] } else { mx[l] };
+                }
+            }
+            let max = mx.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+            let mut tot = [0f32; LANES];
+            for c in sv.chunks_exact_mut(LANES) {
+                for l in 0..LANES {
+                    let e = exp_nonpositive(c[l] - max);
+                    c[l] = e;
+                    tot[l] += e;
+                }
+            }
+            totals[b] = tot.iter().sum::<f32>();
+        }
+        // Weighted values, QB queries per value row.
+        let mut acc = [[0f32; ACC]; QB];
+        #[cfg(target_arch = "x86_64")]
+        let vectorised = FMA && key_size % LANES == 0;
+        #[cfg(not(target_arch = "x86_64"))]
+        let vectorised = false;
+        if vectorised {
+            #[cfg(target_arch = "x86_64")]
+            x86::weighted_values(&values, len, key_size, s.as_ptr(), nkp, &mut acc);
+        } else {
+            for j in 0..len {
+                let v = values.row(j, key_size);
+                for (b, acc) in acc.iter_mut().enumerate() {
+                    let p = s[b * nkp + j];
+                    for d in 0..key_size {
+                        acc[d] = madd::<FMA>(acc[d], p, v[d]);
+                    }
+                }
+            }
+        }
+        for b in 0..nq {
+            let out = std::slice::from_raw_parts_mut(out_ptr(block * QB + b), key_size);
+            let inv = 1.0 / totals[b];
+            for d in 0..key_size {
+                out[d] = acc[b][d] * inv;
+            }
+        }
+    }
+}
+
+/// The logits of QB queries against keys `0..lenp` (`kt` is `[key_size][nkp]`),
+/// divided by `scale`, into `s[b * nkp + j]`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn logits_portable<const FMA: bool>(
+    kt: &[f32],
+    nkp: usize,
+    lenp: usize,
+    qs: &[&[f32]; QB],
+    key_size: usize,
+    scale: f32,
+    s: &mut [f32],
+) {
+    for j0 in (0..lenp).step_by(LANES) {
+        for (b, q) in qs.iter().enumerate() {
+            let mut acc = [0f32; LANES];
+            for (d, &qd) in q[..key_size].iter().enumerate() {
+                let row = &kt[d * nkp + j0..d * nkp + j0 + LANES];
+                for l in 0..LANES {
+                    acc[l] = madd::<FMA>(acc[l], qd, row[l]);
+                }
+            }
+            for l in 0..LANES {
+                s[b * nkp + j0 + l] = acc[l] / scale;
+            }
+        }
+    }
+}
+
+/// The attention's two hot loops in AVX-512 intrinsics (the auto-vectoriser
+/// turned the 4-query blocks into scalar code).
+#[cfg(target_arch = "x86_64")]
+// Index loops over register arrays read like the math and unroll fully.
+#[allow(clippy::needless_range_loop)]
+mod x86 {
+    use super::{KeyRows, LANES, QB};
+    use std::arch::x86_64::*;
+
+    /// As `logits_portable`, with FMA; `key_size` a multiple of 16.
+    ///
+    /// # Safety
+    /// AVX-512F; `kt` holds `key_size * nkp` values, each `qs[b]` `key_size`,
+    /// `s` `QB * nkp`; `lenp <= nkp`, both multiples of 16.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn logits(
+        kt: *const f32,
+        nkp: usize,
+        lenp: usize,
+        qs: &[*const f32; QB],
+        key_size: usize,
+        scale: f32,
+        s: *mut f32,
+    ) {
+        let sc = _mm512_set1_ps(scale);
+        let mut j0 = 0;
+        // 2 key vectors x QB queries: 8 independent FMA chains.
+        while j0 + 2 * LANES <= lenp {
+            let mut acc = [[_mm512_setzero_ps(); 2]; QB];
+            for d in 0..key_size {
+                let r0 = _mm512_loadu_ps(kt.add(d * nkp + j0));
+                let r1 = _mm512_loadu_ps(kt.add(d * nkp + j0 + LANES));
+                for b in 0..QB {
+                    let q = _mm512_set1_ps(*qs[b].add(d));
+                    acc[b][0] = _mm512_fmadd_ps(q, r0, acc[b][0]);
+                    acc[b][1] = _mm512_fmadd_ps(q, r1, acc[b][1]);
+                }
+            }
+            for (b, acc) in acc.iter().enumerate() {
+                _mm512_storeu_ps(s.add(b * nkp + j0), _mm512_div_ps(acc[0], sc));
+                _mm512_storeu_ps(s.add(b * nkp + j0 + LANES), _mm512_div_ps(acc[1], sc));
+            }
+            j0 += 2 * LANES;
+        }
+        if j0 < lenp {
+            let mut acc = [_mm512_setzero_ps(); QB];
+            for d in 0..key_size {
+                let r0 = _mm512_loadu_ps(kt.add(d * nkp + j0));
+                for b in 0..QB {
+                    let q = _mm512_set1_ps(*qs[b].add(d));
+                    acc[b] = _mm512_fmadd_ps(q, r0, acc[b]);
+                }
+            }
+            for (b, acc) in acc.iter().enumerate() {
+                _mm512_storeu_ps(s.add(b * nkp + j0), _mm512_div_ps(*acc, sc));
+            }
+        }
+    }
+
+    /// `acc[b][d] += sum_j s[b * nkp + j] * v_j[d]` over `j < len`, with
+    /// FMA; `key_size` a multiple of 16, at most `ACC`.
+    ///
+    /// # Safety
+    /// AVX-512F; `values` valid for `len` rows of `key_size`; `s` holds
+    /// `QB * nkp` values.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn weighted_values<const ACC: usize>(
+        values: &KeyRows,
+        len: usize,
+        key_size: usize,
+        s: *const f32,
+        nkp: usize,
+        acc: &mut [[f32; ACC]; QB],
+    ) {
+        let mut d0 = 0;
+        while d0 < key_size {
+            match (key_size - d0) / LANES {
+                1 => chunk::<1, ACC>(values, len, key_size, s, nkp, acc, d0),
+                2 => chunk::<2, ACC>(values, len, key_size, s, nkp, acc, d0),
+                3 => chunk::<3, ACC>(values, len, key_size, s, nkp, acc, d0),
+                _ => chunk::<4, ACC>(values, len, key_size, s, nkp, acc, d0),
+            }
+            d0 += 4 * LANES;
+        }
+    }
+
+    /// Dimensions `d0..d0 + 16 NV` of [`weighted_values`]: QB x NV
+    /// accumulators in registers.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn chunk<const NV: usize, const ACC: usize>(
+        values: &KeyRows,
+        len: usize,
+        key_size: usize,
+        s: *const f32,
+        nkp: usize,
+        acc: &mut [[f32; ACC]; QB],
+        d0: usize,
+    ) {
+        let mut a = [[_mm512_setzero_ps(); NV]; QB];
+        for j in 0..len {
+            let v = values.row(j, key_size).as_ptr().add(d0);
+            let vs: [__m512; NV] = std::array::from_fn(|c| _mm512_loadu_ps(v.add(c * LANES)));
+            for b in 0..QB {
+                let p = _mm512_set1_ps(*s.add(b * nkp + j));
+                for c in 0..NV {
+                    a[b][c] = _mm512_fmadd_ps(p, vs[c], a[b][c]);
+                }
+            }
+        }
+        for b in 0..QB {
+            for c in 0..NV {
+                _mm512_storeu_ps(acc[b].as_mut_ptr().add(d0 + c * LANES), a[b][c]);
+            }
+        }
+    }
+}
+
+/// Queries per attention block.
+const QB: usize = 4;
+/// The largest key size the attention supports (its accumulators live on the stack).
+pub(crate) const MAX_KS: usize = 256;
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn attend_head_avx512(
+    key_size: usize,
+    keys: KeyRows,
+    values: KeyRows,
+    mask: &SegmentMask,
+    queries: std::ops::Range<usize>,
+    q_ptr: &dyn Fn(usize) -> *const f32,
+    out_ptr: &dyn Fn(usize) -> *mut f32,
+    kt: &mut Vec<f32>,
+    s: &mut Vec<f32>,
+) {
+    if key_size == 64 {
+        attend_head::<true, 64, 64>(key_size, keys, values, mask, queries, q_ptr, out_ptr, kt, s)
+    } else {
+        attend_head::<true, 0, MAX_KS>(key_size, keys, values, mask, queries, q_ptr, out_ptr, kt, s)
+    }
+}
+
+/// One attention job: a head of one segment of one window.
+pub(crate) struct HeadJob<'a> {
+    pub(crate) keys: KeyRows,
+    pub(crate) values: KeyRows,
+    pub(crate) mask: &'a SegmentMask,
+    pub(crate) queries: std::ops::Range<usize>,
+    /// The `n`-th query's head values at `ptr + n * stride` (`rows` unused).
+    pub(crate) q: Rows,
+    /// Where the `n`-th query's output goes (`rows` unused).
+    pub(crate) out: Rows,
+}
+
+// SAFETY: the pointers are read-only views of buffers that outlive the pool
+// job, except `out`, whose rows x head columns are disjoint between jobs.
+unsafe impl Send for HeadJob<'_> {}
+unsafe impl Sync for HeadJob<'_> {}
+
+/// Runs every head job on the pool.
+///
+/// # Safety
+/// Every job's pointers are valid for the rows its mask and queries name,
+/// and no two jobs write the same output values.
+pub(crate) unsafe fn attention(pool: &Pool, key_size: usize, jobs: &[HeadJob<'_>]) {
+    let fast = has_avx512();
+    pool.run(jobs.len(), |i| {
+        let job = &jobs[i];
+        let q_ptr = |qi: usize| job.q.ptr.add(qi * job.q.stride);
+        let out_ptr = |qi: usize| (job.out.ptr as *mut f32).add(qi * job.out.stride);
+        ATTN_SCRATCH.with(|cell| {
+            let (kt, s) = &mut *cell.borrow_mut();
+            #[cfg(target_arch = "x86_64")]
+            if fast {
+                attend_head_avx512(
+                    key_size,
+                    job.keys,
+                    job.values,
+                    job.mask,
+                    job.queries.clone(),
+                    &q_ptr,
+                    &out_ptr,
+                    kt,
+                    s,
+                );
+                return;
+            }
+            let _ = fast;
+            attend_head::<false, 0, MAX_KS>(
+                key_size,
+                job.keys,
+                job.values,
+                job.mask,
+                job.queries.clone(),
+                &q_ptr,
+                &out_ptr,
+                kt,
+                s,
+            );
+        });
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_accurate_and_exactly_zero_far_below() {
+        let mut z = -87.0f32;
+        while z <= 0.0 {
+            let (got, want) = (exp_nonpositive(z) as f64, (z as f64).exp());
+            assert!(
+                (got - want).abs() <= 1e-6 * want,
+                "exp({z}) = {got}, want {want}"
+            );
+            z += 0.0137;
+        }
+        for z in [-87.01f32, -100.0, -1e30, f32::NEG_INFINITY] {
+            assert_eq!(exp_nonpositive(z), 0.0, "exp({z})");
+        }
+    }
+
+    /// A reproducible value in [-1, 1).
+    fn noise(i: usize, seed: usize) -> f32 {
+        let x = (i as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (seed as u64 * 0xbf58_476d);
+        let x = (x ^ (x >> 29)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        ((x >> 40) as f32 / (1u64 << 23) as f32) - 1.0
+    }
+
+    /// Every build of the attention (AVX-512 with the key size known or
+    /// not, and the portable one, forced) against an f64 computation, over a
+    /// cached prefix plus own rows, with masked keys inside a query's range.
+    #[test]
+    fn attention_matches_f64_on_every_build() {
+        let pool = Pool::new(2).unwrap();
+        for (ks, nq, np) in [
+            (64usize, 23usize, 7usize),
+            (32, 9, 0),
+            (48, 5, 3),
+            (24, 6, 2),
+        ] {
+            let nk = np + nq;
+            let stride = 3 * ks; // rows wider than one head, as in the model
+            let own: Vec<f32> = (0..nq * stride).map(|i| noise(i, ks) * 2.0).collect();
+            let prefix: Vec<f32> = (0..np * 2 * ks).map(|i| noise(i, ks + 1) * 2.0).collect();
+            // own row r: q = [0, ks), k = [ks, 2ks), v = [2ks, 3ks); prefix row: k then v.
+            let mask = SegmentMask {
+                len: (0..nq).map(|q| (np + q + 1 + q % 3).min(nk)).collect(),
+                masked: (0..nq)
+                    .map(|q| {
+                        if q % 4 == 1 {
+                            vec![0, (np + q) as u32]
+                        } else {
+                            vec![]
+                        }
+                    })
+                    .collect(),
+            };
+            let keys = KeyRows {
+                prefix: Rows {
+                    ptr: prefix.as_ptr(),
+                    rows: np,
+                    stride: 2 * ks,
+                },
+                own: Rows {
+                    ptr: own[ks..].as_ptr(),
+                    rows: nq,
+                    stride,
+                },
+            };
+            let values = KeyRows {
+                prefix: Rows {
+                    ptr: prefix.as_ptr().wrapping_add(ks),
+                    rows: np,
+                    stride: 2 * ks,
+                },
+                own: Rows {
+                    ptr: own[2 * ks..].as_ptr(),
+                    rows: nq,
+                    stride,
+                },
+            };
+            // Key (or value) j: prefix row j holds k then v; own row r holds q, k, v.
+            let key = |j: usize, v: bool| -> Vec<f64> {
+                let at = if j < np {
+                    j * 2 * ks + usize::from(v) * ks
+                } else {
+                    (j - np) * stride + ks + usize::from(v) * ks
+                };
+                let rows = if j < np { &prefix } else { &own };
+                rows[at..at + ks].iter().map(|&x| x as f64).collect()
+            };
+            let mut want = vec![0f64; nq * ks];
+            for q in 0..nq {
+                let qv: Vec<f64> = own[q * stride..q * stride + ks]
+                    .iter()
+                    .map(|&x| x as f64)
+                    .collect();
+                let logits: Vec<f64> = (0..nk)
+                    .map(|j| {
+                        let ok = j < mask.len[q] && !mask.masked[q].contains(&(j as u32));
+                        if ok {
+                            qv.iter()
+                                .zip(key(j, false))
+                                .map(|(a, b)| a * b)
+                                .sum::<f64>()
+                                / (ks as f64).sqrt()
+                        } else {
+                            -1e30
+                        }
+                    })
+                    .collect();
+                let max = logits.iter().cloned().fold(f64::MIN, f64::max);
+                let e: Vec<f64> = logits.iter().map(|l| (l - max).exp()).collect();
+                let tot: f64 = e.iter().sum();
+                for (j, ej) in e.iter().enumerate() {
+                    for (d, v) in key(j, true).iter().enumerate() {
+                        want[q * ks + d] += ej / tot * v;
+                    }
+                }
+            }
+            let run = |build: usize| -> Vec<f32> {
+                let mut out = vec![f32::NAN; nq * ks];
+                let job = HeadJob {
+                    keys,
+                    values,
+                    mask: &mask,
+                    queries: 0..nq,
+                    q: Rows {
+                        ptr: own.as_ptr(),
+                        rows: 0,
+                        stride,
+                    },
+                    out: Rows {
+                        ptr: out.as_mut_ptr(),
+                        rows: 0,
+                        stride: ks,
+                    },
+                };
+                // SAFETY: the buffers above hold every row the job names.
+                unsafe {
+                    match build {
+                        0 => attention(&pool, ks, std::slice::from_ref(&job)),
+                        _ => {
+                            let q_ptr = |n: usize| job.q.ptr.add(n * stride);
+                            let out_ptr = |n: usize| (job.out.ptr as *mut f32).add(n * ks);
+                            let (mut kt, mut s) = (Vec::new(), Vec::new());
+                            attend_head::<false, 0, MAX_KS>(
+                                ks,
+                                keys,
+                                values,
+                                &mask,
+                                0..nq,
+                                &q_ptr,
+                                &out_ptr,
+                                &mut kt,
+                                &mut s,
+                            );
+                        }
+                    }
+                }
+                out
+            };
+            for build in [0, 1] {
+                let got = run(build);
+                for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
+                    assert!(
+                        (g as f64 - w).abs() < 1e-5,
+                        "key size {ks}, build {build}, value {i}: {g} vs {w}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn layer_norm_matches_f64() {
+        let pool = Pool::new(2).unwrap();
+        let d = 37;
+        let rows = 40;
+        let x: Vec<f32> = (0..rows * d)
+            .map(|i| ((i * 7919) % 113) as f32 * 0.1 - 5.0)
+            .collect();
+        let scale: Vec<f32> = (0..d).map(|i| 0.5 + i as f32 * 0.03).collect();
+        let offset: Vec<f32> = (0..d).map(|i| i as f32 * -0.01).collect();
+        let mut out = vec![0f32; rows * d];
+        layer_norm(&pool, &x, &scale, &offset, &mut out);
+        for r in 0..rows {
+            let row: Vec<f64> = x[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
+            let mean = row.iter().sum::<f64>() / d as f64;
+            let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / d as f64;
+            for i in 0..d {
+                let want =
+                    (row[i] - mean) / (var + 1e-5).sqrt() * scale[i] as f64 + offset[i] as f64;
+                let got = out[r * d + i] as f64;
+                assert!(
+                    (got - want).abs() < 1e-5,
+                    "row {r} col {i}: {got} vs {want}"
+                );
+            }
+        }
+    }
+}

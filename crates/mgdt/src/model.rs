@@ -61,7 +61,9 @@ impl std::fmt::Debug for Packed {
 /// `hk.Linear`: `y = x @ w + b`, with `w` stored `[in, out]`.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    w: Tensor,
+    /// `None` once the layer is packed: the packed copy is then the only
+    /// one kept, so a packed model holds its weights once.
+    w: Option<Tensor>,
     b: Tensor,
     packed: Option<Packed>,
 }
@@ -69,20 +71,28 @@ pub struct Linear {
 impl Linear {
     fn load(weights: &Weights, module: &str) -> Result<Self> {
         Ok(Self {
-            w: weights.get(&format!("{module}/w"))?.clone(),
+            w: Some(weights.get(&format!("{module}/w"))?.clone()),
             b: weights.get(&format!("{module}/b"))?.clone(),
             packed: None,
         })
     }
 
+    /// The candle weights (present unless packed or fused into another layer).
+    fn w(&self) -> Result<&Tensor> {
+        self.w.as_ref().ok_or_else(|| {
+            Error::Config("a packed layer's candle weights were released at packing".into())
+        })
+    }
+
     fn pack(&mut self, precision: Precision, pool: &Arc<Pool>) -> Result<()> {
-        let (k, n) = self.w.dims2()?;
-        let w: Vec<f32> = self.w.flatten_all()?.to_vec1()?;
+        let (k, n) = self.w()?.dims2()?;
+        let w: Vec<f32> = self.w()?.flatten_all()?.to_vec1()?;
         let b: Vec<f32> = self.b.to_vec1()?;
         self.packed = Some(Packed {
             linear: Arc::new(PackedLinear::new(&w, Some(&b), k, n, precision)),
             pool: pool.clone(),
         });
+        self.w = None;
         Ok(())
     }
 
@@ -97,10 +107,10 @@ impl Linear {
         let inner = dims[dims.len() - 1];
         let y = x
             .reshape((rows, inner))?
-            .matmul(&self.w)?
+            .matmul(self.w()?)?
             .broadcast_add(&self.b)?;
         let mut out = dims;
-        *out.last_mut().expect("non-empty dims") = self.w.dim(1)?;
+        *out.last_mut().expect("non-empty dims") = self.w()?.dim(1)?;
         Ok(y.reshape(out)?)
     }
 
@@ -123,9 +133,9 @@ impl Linear {
             p.linear.forward_with(x, m, out, &p.pool, epi);
             return Ok(());
         }
-        let (k, n) = self.w.dims2()?;
+        let (k, n) = self.w()?.dims2()?;
         let y: Vec<f32> = Tensor::from_slice(x, (m, k), &Device::Cpu)?
-            .matmul(&self.w)?
+            .matmul(self.w()?)?
             .broadcast_add(&self.b)?
             .flatten_all()?
             .to_vec1()?;
@@ -158,9 +168,10 @@ impl Linear {
         Ok((dims, out))
     }
 
-    /// The weight matrix `[in, out]`.
-    pub fn weight(&self) -> &Tensor {
-        &self.w
+    /// The weight matrix `[in, out]`; `None` once packed (the kernel's
+    /// layout is then the only copy).
+    pub fn weight(&self) -> Option<&Tensor> {
+        self.w.as_ref()
     }
 
     /// The bias `[out]`.
@@ -256,10 +267,10 @@ impl Attention {
     fn pack(&mut self, precision: Precision, pool: &Arc<Pool>) -> Result<()> {
         self.query.pack(precision, pool)?;
         self.linear.pack(precision, pool)?;
-        let (k, n) = self.key.w.dims2()?;
+        let (k, n) = self.key.w()?.dims2()?;
         let (wk, wv): (Vec<f32>, Vec<f32>) = (
-            self.key.w.flatten_all()?.to_vec1()?,
-            self.value.w.flatten_all()?.to_vec1()?,
+            self.key.w()?.flatten_all()?.to_vec1()?,
+            self.value.w()?.flatten_all()?.to_vec1()?,
         );
         let mut w = Vec::with_capacity(2 * k * n);
         for r in 0..k {
@@ -272,6 +283,9 @@ impl Attention {
             linear: Arc::new(PackedLinear::new(&w, Some(&b), k, 2 * n, precision)),
             pool: pool.clone(),
         });
+        // The fused layer replaces both.
+        self.key.w = None;
+        self.value.w = None;
         Ok(())
     }
 
@@ -437,7 +451,7 @@ impl Embeddings {
         };
         Ok(Self {
             image_emb: Linear {
-                w: conv.reshape((patch_in, c.d_model))?,
+                w: Some(conv.reshape((patch_in, c.d_model))?),
                 b: weights.get(&format!("{EMBED}/image_emb/b"))?.clone(),
                 packed: None,
             },

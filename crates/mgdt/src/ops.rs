@@ -21,11 +21,15 @@ fn exp_nonpositive(z: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
-    // Round to nearest without a libm call (valid for |x| < 2^22).
+    // Round to nearest without a libm call (valid for |x| < 2^22): adding
+    // 1.5 * 2^23 leaves the integer in the low mantissa bits, so k is also
+    // read from the bits (an `as i32` cast saturates, which does not vectorise).
     const MAGIC: f32 = 12_582_912.0;
     let tiny = z < -87.0;
     let z = z.max(-87.0);
-    let k = (z * LOG2E + MAGIC) - MAGIC;
+    let kf = z * LOG2E + MAGIC;
+    let ki = kf.to_bits() as i32 - MAGIC.to_bits() as i32;
+    let k = kf - MAGIC;
     let r = (z - k * LN2_HI) - k * LN2_LO;
     // exp(r) on |r| <= ln2/2: Taylor to degree 7 (relative error < 2e-9).
     let p = 1.0
@@ -34,7 +38,7 @@ fn exp_nonpositive(z: f32) -> f32 {
                 + r * (1.0 / 6.0
                     + r * (1.0 / 24.0
                         + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
-    let scale = f32::from_bits(((k as i32 + 127) as u32) << 23);
+    let scale = f32::from_bits(((ki + 127) as u32) << 23);
     if tiny {
         0.0
     } else {
@@ -95,12 +99,16 @@ fn par_chunks(pool: &Pool, n: usize, chunk: usize, f: impl Fn(usize, usize) + Sy
 /// Lanes of the partial sums (one zmm of f32).
 const LANES: usize = 16;
 
+/// Partial sums per row reduction: four vectors, so the adds of a row are
+/// four independent chains instead of one (LayerNorm was latency-bound).
+const PARTIALS: usize = 4 * LANES;
+
 #[inline(always)]
-fn sum<const FMA: bool>(x: &[f32]) -> f32 {
-    let mut acc = [0f32; LANES];
-    let mut chunks = x.chunks_exact(LANES);
+fn sum(x: &[f32]) -> f32 {
+    let mut acc = [0f32; PARTIALS];
+    let mut chunks = x.chunks_exact(PARTIALS);
     for c in &mut chunks {
-        for l in 0..LANES {
+        for l in 0..PARTIALS {
             acc[l] += c[l];
         }
     }
@@ -113,10 +121,10 @@ fn sum<const FMA: bool>(x: &[f32]) -> f32 {
 
 #[inline(always)]
 fn sum_sq_dev<const FMA: bool>(x: &[f32], mean: f32) -> f32 {
-    let mut acc = [0f32; LANES];
-    let mut chunks = x.chunks_exact(LANES);
+    let mut acc = [0f32; PARTIALS];
+    let mut chunks = x.chunks_exact(PARTIALS);
     for c in &mut chunks {
-        for l in 0..LANES {
+        for l in 0..PARTIALS {
             let d = c[l] - mean;
             acc[l] = madd::<FMA>(acc[l], d, d);
         }
@@ -136,7 +144,7 @@ fn sum_sq_dev<const FMA: bool>(x: &[f32], mean: f32) -> f32 {
 #[inline(always)]
 fn layer_norm_row<const FMA: bool>(x: &[f32], scale: &[f32], offset: &[f32], out: &mut [f32]) {
     let d = x.len() as f32;
-    let mean = sum::<FMA>(x) / d;
+    let mean = sum(x) / d;
     let var = sum_sq_dev::<FMA>(x, mean) / d;
     let inv = 1.0 / (var + crate::model::LAYER_NORM_EPS as f32).sqrt();
     for i in 0..x.len() {
@@ -288,16 +296,25 @@ unsafe fn attend_head<const FMA: bool, const KS: usize, const ACC: usize>(
     if s.len() < QB * nkp {
         s.resize(QB * nkp, 0.0);
     }
-    // Keys transposed, `[key_size][nkp]`, so the logits of 16 keys are one
-    // vector accumulated over the head's dimensions.
-    for j in 0..nk {
-        let k = keys.row(j, key_size);
-        for (d, &v) in k.iter().enumerate() {
-            *kt.get_unchecked_mut(d * nkp + j) = v;
+    // Keys transposed, `[key_size][nkp]` (zero past `nk`), so the logits of
+    // 16 keys are one vector accumulated over the head's dimensions.
+    #[cfg(target_arch = "x86_64")]
+    let transposed = FMA && key_size % LANES == 0;
+    #[cfg(not(target_arch = "x86_64"))]
+    let transposed = false;
+    if transposed {
+        #[cfg(target_arch = "x86_64")]
+        x86::transpose_keys(&keys, nk, key_size, kt.as_mut_ptr(), nkp);
+    } else {
+        for j in 0..nk {
+            let k = keys.row(j, key_size);
+            for (d, &v) in k.iter().enumerate() {
+                *kt.get_unchecked_mut(d * nkp + j) = v;
+            }
         }
-    }
-    for d in 0..key_size {
-        kt[d * nkp + nk..d * nkp + nkp].fill(0.0);
+        for d in 0..key_size {
+            kt[d * nkp + nk..d * nkp + nkp].fill(0.0);
+        }
     }
     let scale = (key_size as f32).sqrt();
     let mask_value = crate::model::MASK_VALUE as f32;
@@ -416,6 +433,70 @@ fn logits_portable<const FMA: bool>(
 mod x86 {
     use super::{KeyRows, LANES, QB};
     use std::arch::x86_64::*;
+
+    /// `kt[d * nkp + j] = key_j[d]` for `j < nkp` (zero past `nk`), 16 x 16
+    /// blocks at a time through registers; `key_size` a multiple of 16.
+    ///
+    /// # Safety
+    /// AVX-512F; `keys` valid for `nk` rows of `key_size`; `kt` holds
+    /// `key_size * nkp` values; `nkp` a multiple of 16, at least `nk`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn transpose_keys(
+        keys: &KeyRows,
+        nk: usize,
+        key_size: usize,
+        kt: *mut f32,
+        nkp: usize,
+    ) {
+        for j0 in (0..nkp).step_by(LANES) {
+            for d0 in (0..key_size).step_by(LANES) {
+                let rows: [__m512; LANES] = std::array::from_fn(|l| {
+                    if j0 + l < nk {
+                        _mm512_loadu_ps(keys.row(j0 + l, key_size).as_ptr().add(d0))
+                    } else {
+                        _mm512_setzero_ps()
+                    }
+                });
+                let cols = transpose16(rows);
+                for (c, col) in cols.iter().enumerate() {
+                    _mm512_storeu_ps(kt.add((d0 + c) * nkp + j0), *col);
+                }
+            }
+        }
+    }
+
+    /// The 16 x 16 transpose: `out[c][r] = rows[r][c]`.
+    #[target_feature(enable = "avx512f")]
+    fn transpose16(r: [__m512; 16]) -> [__m512; 16] {
+        // Pairs of rows interleaved by 32 bits, then by 64 bits: `u[4g + i]`
+        // holds, in 128-bit block k, column 4k + i of rows 4g..4g + 4.
+        let mut u = [_mm512_setzero_ps(); 16];
+        for g in 0..4 {
+            let r0 = r[4 * g];
+            let (r1, r2, r3) = (r[4 * g + 1], r[4 * g + 2], r[4 * g + 3]);
+            let t0 = _mm512_castps_pd(_mm512_unpacklo_ps(r0, r1));
+            let t1 = _mm512_castps_pd(_mm512_unpackhi_ps(r0, r1));
+            let t2 = _mm512_castps_pd(_mm512_unpacklo_ps(r2, r3));
+            let t3 = _mm512_castps_pd(_mm512_unpackhi_ps(r2, r3));
+            u[4 * g] = _mm512_castpd_ps(_mm512_unpacklo_pd(t0, t2));
+            u[4 * g + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(t0, t2));
+            u[4 * g + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(t1, t3));
+            u[4 * g + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(t1, t3));
+        }
+        // Gather block k of the four row groups: column 4k + i.
+        let mut out = [_mm512_setzero_ps(); 16];
+        for i in 0..4 {
+            let v0 = _mm512_shuffle_f32x4::<0x88>(u[i], u[4 + i]);
+            let v1 = _mm512_shuffle_f32x4::<0xDD>(u[i], u[4 + i]);
+            let w0 = _mm512_shuffle_f32x4::<0x88>(u[8 + i], u[12 + i]);
+            let w1 = _mm512_shuffle_f32x4::<0xDD>(u[8 + i], u[12 + i]);
+            out[i] = _mm512_shuffle_f32x4::<0x88>(v0, w0);
+            out[8 + i] = _mm512_shuffle_f32x4::<0xDD>(v0, w0);
+            out[4 + i] = _mm512_shuffle_f32x4::<0x88>(v1, w1);
+            out[12 + i] = _mm512_shuffle_f32x4::<0xDD>(v1, w1);
+        }
+        out
+    }
 
     /// As `logits_portable`, with FMA; `key_size` a multiple of 16.
     ///

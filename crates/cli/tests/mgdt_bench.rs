@@ -163,6 +163,42 @@ fn save_random_writes_weights_it_can_time() {
     assert_eq!(j["model"]["source"].as_str().unwrap(), w.to_str().unwrap());
 }
 
+/// `--accuracy` compares the fast mode against the exact mode: the fast
+/// numbers must differ (else the comparison says nothing) and stay within the
+/// issue's KL bound on the action distribution.
+#[test]
+fn accuracy_reports_fast_against_exact() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("a.json");
+    let o = bench(&[
+        "--weights",
+        "random",
+        "--random-size",
+        "tiny",
+        "--mode",
+        "fast",
+        "--steps",
+        "1",
+        "--accuracy",
+        "12",
+        "--json",
+        out.to_str().unwrap(),
+    ]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout.contains("fast vs exact on 12 windows"), "{stdout}");
+    let a = &read_json(&out)["fast_vs_exact"];
+    assert_eq!(a["windows"], 12);
+    for key in ["max_abs_return_logit", "max_abs_action_logit"] {
+        let v = a[key].as_f64().unwrap();
+        assert!(v > 0.0 && v < 0.5, "{key} = {v}");
+    }
+    for key in ["max_kl_return", "max_kl_action", "max_kl_action_top50"] {
+        let v = a[key].as_f64().unwrap();
+        assert!((0.0..=1e-3).contains(&v), "{key} = {v}");
+    }
+}
+
 #[test]
 fn bad_flags_exit_2_naming_the_flag() {
     let cases: &[(&[&str], &str)] = &[

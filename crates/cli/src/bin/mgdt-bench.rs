@@ -98,6 +98,11 @@ struct Args {
     /// Also write the results as JSON to this file.
     #[arg(long, value_name = "OUT")]
     json: Option<PathBuf>,
+    /// After the timings, compare the fast mode against the exact mode on
+    /// this many pseudo-random windows of the same weights (max abs logit
+    /// error, KL of the return and action distributions); 0 skips it.
+    #[arg(long, default_value_t = 0, value_name = "WINDOWS")]
+    accuracy: usize,
 }
 
 #[derive(Debug, Clone)]
@@ -267,6 +272,19 @@ fn run(args: Args) -> Result<()> {
     }
     let c = config.context("no mode was run")?;
     let flops = StepFlops::for_config(&c);
+    let accuracy = if args.accuracy > 0 {
+        let weights = source.load(args.seed)?;
+        let model = |mode: Mode| {
+            mgdt::MultiGameDecisionTransformer::with_backend(&weights, mode.backend(args.threads))
+                .with_context(|| format!("building the {} model for --accuracy", mode.name()))
+        };
+        let (exact, fast) = (model(Mode::Exact)?, model(Mode::Fast)?);
+        drop(weights);
+        let a = measure::accuracy(&exact, &fast, args.accuracy, args.seed).context("--accuracy")?;
+        Some(a)
+    } else {
+        None
+    };
 
     println!(
         "mgdt-bench: {} (d_model {}, {} layers, {:.1}M parameters), game {}, {} timed steps after {} warm-up",
@@ -293,6 +311,21 @@ fn run(args: Args) -> Result<()> {
     println!("{}", header());
     for r in &rows {
         println!("{r}");
+    }
+    if let Some(a) = &accuracy {
+        println!(
+            "fast vs exact on {} windows: max abs logit error return {:.2e}, action {:.2e}; \
+             max KL(exact || fast): return softmax {:.2e}, action softmax {:.2e}, \
+             top-50% action distribution {:.2e} (kept sets differ in {} of {} windows)",
+            a.windows,
+            a.max_abs_return_logit,
+            a.max_abs_action_logit,
+            a.max_kl_return,
+            a.max_kl_action,
+            a.max_kl_action_top50,
+            a.top50_set_differs,
+            a.windows
+        );
     }
 
     if let Some(out) = &args.json {
@@ -326,6 +359,7 @@ fn run(args: Args) -> Result<()> {
             "game": args.game,
             "seed": args.seed,
             "results": results,
+            "fast_vs_exact": accuracy,
         });
         let text = serde_json::to_string_pretty(&doc)?;
         mtro_cli::write_atomic(out, text.as_bytes())

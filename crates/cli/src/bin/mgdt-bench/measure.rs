@@ -307,3 +307,114 @@ pub fn kernel_name(engine: &Engine) -> String {
         .and_then(|b| b.parts().1.projections()[0].kernel())
         .map_or_else(|| "candle".to_string(), |k| k.to_string())
 }
+
+/// How far the fast mode's numbers are from the exact mode's on the same
+/// weights and windows (the two policy passes the engine runs).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Accuracy {
+    /// Windows compared.
+    pub windows: usize,
+    /// Max abs difference of the first pass's return logits.
+    pub max_abs_return_logit: f64,
+    /// Max abs difference of the second pass's action logits.
+    pub max_abs_action_logit: f64,
+    /// Max KL(exact || fast) of the return softmax (nats).
+    pub max_kl_return: f64,
+    /// Max KL(exact || fast) of the action softmax (nats).
+    pub max_kl_action: f64,
+    /// Max KL of the sampled action distribution (top 50% of the logits,
+    /// as the reference samples) over the windows where both modes keep the
+    /// same actions.
+    pub max_kl_action_top50: f64,
+    /// Windows where the top-50% filter keeps different actions (two logits
+    /// straddle the median within the bf16 error; their KL is infinite).
+    pub top50_set_differs: usize,
+}
+
+fn softmax(x: &[f32]) -> Vec<f64> {
+    let m = x
+        .iter()
+        .map(|&v| f64::from(v))
+        .fold(f64::NEG_INFINITY, f64::max);
+    let e: Vec<f64> = x.iter().map(|&v| (f64::from(v) - m).exp()).collect();
+    let s: f64 = e.iter().sum();
+    e.into_iter().map(|v| v / s).collect()
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| f64::from((x - y).abs()))
+        .fold(0.0, f64::max)
+}
+
+/// Runs both policy passes of `exact` and `fast` (the same weights) on
+/// `windows` pseudo-random windows (frames, actions, rewards and the
+/// timestep-0 target return drawn from `seed`) and compares what they give.
+pub fn accuracy(
+    exact: &mgdt::MultiGameDecisionTransformer,
+    fast: &mgdt::MultiGameDecisionTransformer,
+    windows: usize,
+    seed: u64,
+) -> anyhow::Result<Accuracy> {
+    let c = exact.config();
+    let t = c.window;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_acc0);
+    let mut acc = Accuracy {
+        windows,
+        max_abs_return_logit: 0.0,
+        max_abs_action_logit: 0.0,
+        max_kl_return: 0.0,
+        max_kl_action: 0.0,
+        max_kl_action_top50: 0.0,
+        top50_set_differs: 0,
+    };
+    let rows = |t: &candle_core::Tensor| -> anyhow::Result<Vec<f32>> {
+        Ok(t.flatten_all()?.to_vec1::<f32>()?)
+    };
+    for _ in 0..windows {
+        let obs: Vec<u8> = (0..t * c.frame_len()).map(|_| rng.random::<u8>()).collect();
+        let actions: Vec<i32> = (0..t)
+            .map(|_| rng.random_range(0..c.num_actions as i32))
+            .collect();
+        let rewards: Vec<f32> = (0..t)
+            .map(|_| {
+                if rng.random_range(0..4) == 0 {
+                    1.0
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let target = rng.random_range(c.return_min..c.return_max());
+        let returns = vec![target; t];
+        let x = mgdt::Inputs {
+            batch: 1,
+            observations: &obs,
+            returns: &returns,
+            actions: &actions,
+            rewards: &rewards,
+        };
+        let frame0 = &obs[..c.frame_len()];
+        let (fe, ff) = (exact.first_pass(1, frame0)?, fast.first_pass(1, frame0)?);
+        let (re, rf) = (rows(&fe.return_logits)?, rows(&ff.return_logits)?);
+        acc.max_abs_return_logit = acc.max_abs_return_logit.max(max_abs(&re, &rf));
+        let kl_ret = mtro::strategy::kl_divergence(&softmax(&re), &softmax(&rf));
+        acc.max_kl_return = acc.max_kl_return.max(kl_ret);
+        let ae = rows(&exact.second_pass(&x, &fe)?)?;
+        let af = rows(&fast.second_pass(&x, &ff)?)?;
+        acc.max_abs_action_logit = acc.max_abs_action_logit.max(max_abs(&ae, &af));
+        let kl_act = mtro::strategy::kl_divergence(&softmax(&ae), &softmax(&af));
+        acc.max_kl_action = acc.max_kl_action.max(kl_act);
+        let to64 = |p: Vec<f32>| p.into_iter().map(f64::from).collect::<Vec<f64>>();
+        let pe = to64(mtro::action::action_distribution(&ae, 1.0, 50.0)?);
+        let pf = to64(mtro::action::action_distribution(&af, 1.0, 50.0)?);
+        if pe.iter().zip(&pf).any(|(a, b)| (*a > 0.0) != (*b > 0.0)) {
+            acc.top50_set_differs += 1;
+        } else {
+            let kl = mtro::strategy::kl_divergence(&pe, &pf);
+            acc.max_kl_action_top50 = acc.max_kl_action_top50.max(kl);
+        }
+    }
+    Ok(acc)
+}

@@ -1,21 +1,55 @@
 //! The AMX bf16 kernel: `tdpbf16ps` through stable `asm!` (Rust's AMX
 //! intrinsics are nightly-only).
 //!
-//! Design (the one perf-notes measured at 35-38 ms per 200M step):
+//! Design:
 //! - all 8 tiles are 16 rows x 64 bytes: C tiles tmm0-3 (16 x 16 f32),
 //!   A tiles tmm4-5 (16 rows x 32 bf16), B tiles tmm6-7 (16 k-pairs x 16
 //!   columns, the "VNNI" pair layout `tdpbf16ps` expects);
 //! - a 2 x 2 block of C tiles (32 rows x 32 columns) per micro-kernel call,
 //!   1 x 2 for a last odd row tile;
 //! - weights packed once into `[panel of 32 cols][k-block of 32][2 tiles]`
-//!   1 KiB tiles, so each part streams its slice of the weights from DRAM
-//!   exactly once, in address order;
-//! - activations rounded to bf16 and packed per call into
-//!   `[row tile][k-block][16][32]` 1 KiB tiles (hot in L2);
-//! - K chunked by `KCH` blocks (256 values): the 16 KiB of weights of one
-//!   chunk stay in L1 while every row block passes over it; f32 partial sums
-//!   live in a per-part accumulator buffer between chunks;
-//! - all buffers 4 KiB aligned.
+//!   1 KiB tiles in 2 MiB huge pages (see `scratch`);
+//! - activations rounded to bf16 (AVX-512, the rounding of
+//!   [`crate::f32_to_bf16_bits`]) and packed per call into
+//!   `[row tile][k-block][16][32]` 1 KiB tiles, by both threads in parts of
+//!   one row tile x 512 values of k;
+//! - work units of up to 16 pairs of row tiles x a group of column panels,
+//!   taken dynamically. Inside a unit: K chunk (8 k-blocks = 256 values)
+//!   outermost, then panel, then pair, so the chunk's activations stay in
+//!   L2 across the unit's panels and a panel's 16 KiB chunk of weights stays
+//!   in L1 across the pairs; f32 partial sums wait in a per-thread buffer
+//!   (at most 512 KiB) between chunks, and the last chunk finishes each
+//!   32 x 32 block (bias, epilogue, AVX-512) into `out` while it is hot;
+//! - every tile call `prefetcht1`s its share of the weights two panel-chunks
+//!   ahead, so the DRAM stream never waits for a whole chunk;
+//! - the column group is ~1/8 of the panels where the activations stay in
+//!   L2 anyway (one row block of <= 768 KiB), else as wide as the partial-sum
+//!   budget allows (M = 152, K = 5120: 1.6 MB of activations per unit).
+//!
+//! Why (2 vCPUs of a Sapphire Rapids VM, 2026-12-12, 40-matmul 200M step,
+//! best of 7, the previous kernel in the same session back to back):
+//! - M = 36: 27.5-28.3 -> 20.7-21.6 ms. Bound by the weight stream:
+//!   `prefetcht1` lets a core keep more misses in flight than `prefetcht0`
+//!   (a 2-thread streaming microbenchmark: 22-23 GB/s against 16-19 GB/s);
+//! - M = 152: 59-72 -> 38.9-44.9 ms. The previous kernel spent ~15% in
+//!   scalar activation packing and ~10% in a scalar epilogue. What is left
+//!   is about the SUM of compute (1.9 TFLOP/s per core with operands in
+//!   cache) and streaming (11-12 GB/s per core) time: on this VM an AMX core
+//!   does not overlap the two (a microbenchmark of the bare loop gave the
+//!   same sum, whatever the prefetch distance or hint), so 28 ms was not
+//!   reached;
+//! - M = 4864: 1.93-2.07 -> 1.28-1.36 s (0.92-0.99 -> 1.40-1.49 TFLOP/s):
+//!   the previous order re-read a 512-row block's activations from DRAM for
+//!   every panel. Now bound by memory traffic too (activations re-read per
+//!   column group, weights per row block, 25-100 MB f32 inputs and outputs
+//!   per layer), short of 2.5 TFLOP/s.
+//! - Tried, not kept: K chunks of 16 (slower: 1.9 vs 1.5 ms on a
+//!   1280 x 3840 layer at M = 152) or 4 and 6 (no better); prefetching 1, 4,
+//!   8 or 16 chunks ahead (no better than 2); one prefetch per 1-4 KiB
+//!   leaving the rest to the hardware prefetcher (15-20% slower); software
+//!   prefetch of the activations into L1 (slower); whole-K runs with the
+//!   sums in tiles at large M (5-10% slower than the chunked order);
+//!   partial-sum budgets of 256 KiB and 1 MiB (no better).
 //!
 //! Tile configuration is per thread: each thread loads it before its first
 //! work unit of a job and releases the tiles at the end, so a pool thread
@@ -51,7 +85,7 @@ pub(crate) fn pack_weights(w: &[f32], k: usize, n: usize) -> AVec<u16> {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use x86::{forward, KNOBS, STATS};
+pub(crate) use x86::forward;
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
@@ -71,8 +105,9 @@ mod x86 {
     const PACK_KB: usize = 16;
     /// At most this many column panels per work unit (1024 columns).
     const MAX_GROUP: usize = 32;
-    /// Column panels per unit where the activations stay in L2 anyway.
-    const MIN_GROUP: usize = 8;
+    /// At most this many column panels per unit where the activations stay
+    /// in L2 anyway (narrow units balance better).
+    const RESIDENT_GROUP: usize = 8;
     /// Bytes of partial sums per thread (pairs x panels x 4 KiB): they stay
     /// in L2 between K chunks.
     const CBUF_MAX: usize = 512 << 10;
@@ -91,14 +126,6 @@ mod x86 {
     const PF_AHEAD: usize = 2;
     /// Bytes of one (panel, k-block) of packed weights: two 1 KiB tiles.
     const BKB: usize = 2048;
-
-    // TEMPORARY tuning switches (removed before hand-off).
-    pub(crate) static STATS: [AtomicUsize; 6] = [const { AtomicUsize::new(0) }; 6];
-    pub(crate) static KNOBS: [AtomicUsize; 8] = [const { AtomicUsize::new(0) }; 8];
-    #[inline(always)]
-    pub(crate) fn knob(i: usize) -> usize {
-        KNOBS[i].load(Ordering::Relaxed)
-    }
 
     #[repr(C, align(64))]
     struct TileConfig {
@@ -161,10 +188,9 @@ mod x86 {
             // (M = 152, K = 5120: 1.6 MB of activations per unit), up to the
             // partial-sum budget of CBUF_MAX bytes per thread.
             let a_block = mb * 2 * kblocks * 1024;
-            let cbuf_max = if knob(6) == 0 { CBUF_MAX } else { knob(6) << 10 };
-            let cap = (cbuf_max / (mb * 4096)).clamp(1, MAX_GROUP);
+            let cap = (CBUF_MAX / (mb * 4096)).clamp(1, MAX_GROUP);
             let group = if row_blocks == 1 && a_block <= A_RESIDENT {
-                (panels / (4 * threads)).clamp(1, MIN_GROUP.min(cap))
+                (panels / (4 * threads)).clamp(1, RESIDENT_GROUP.min(cap))
             } else {
                 div_ceil(panels, 2 * threads).clamp(1, cap)
             };
@@ -230,15 +256,10 @@ mod x86 {
         let kparts = div_ceil(kblocks, PACK_KB);
         let parts = mtiles * kparts;
         pool.run_job(&|| {
-            let tsc0 = unsafe { std::arch::x86_64::_rdtsc() };
             loop {
                 let part = next_pack.fetch_add(1, Ordering::Relaxed);
                 if part >= parts {
                     break;
-                }
-                if knob(2) == 1 {
-                    packed_parts.fetch_add(1, Ordering::Release);
-                    continue;
                 }
                 let (mt, kp) = (part / kparts, part % kparts);
                 let kbs = kp * PACK_KB..((kp + 1) * PACK_KB).min(kblocks);
@@ -252,9 +273,7 @@ mod x86 {
                 };
                 packed_parts.fetch_add(1, Ordering::Release);
             }
-            let tsc1 = unsafe { std::arch::x86_64::_rdtsc() };
             wait_until(|| packed_parts.load(Ordering::Acquire) == parts);
-            let tsc2 = unsafe { std::arch::x86_64::_rdtsc() };
             let slot = slots.fetch_add(1, Ordering::Relaxed);
             // SAFETY: each joining thread gets its own slot (a thread joins a
             // job at most once, so slot < threads).
@@ -294,11 +313,6 @@ mod x86 {
                 // SAFETY: tiles were configured on this thread.
                 unsafe { release_tiles() };
             }
-            let tsc3 = unsafe { std::arch::x86_64::_rdtsc() };
-            let s = if slot == 0 { 0 } else { 3 };
-            STATS[s].fetch_add((tsc1 - tsc0) as usize, Ordering::Relaxed);
-            STATS[s + 1].fetch_add((tsc2 - tsc1) as usize, Ordering::Relaxed);
-            STATS[s + 2].fetch_add((tsc3 - tsc2) as usize, Ordering::Relaxed);
         });
     }
 
@@ -406,11 +420,7 @@ mod x86 {
         // Lines of the next panel-chunk each tile call prefetches per
         // k-block, so that all calls of a block together cover its 32
         // lines per k-block.
-        let npf = if knob(0) == 1 {
-            0
-        } else {
-            div_ceil(BKB / 64, calls)
-        };
+        let npf = div_ceil(BKB / 64, calls);
         let bbase = bpack as *const u8;
         let block = |jp: usize, kc0: usize| bbase.add((jp * kblocks + kc0) * BKB);
         let gw = panels.len();
@@ -425,8 +435,7 @@ mod x86 {
             let last = kc0 + kch == kblocks;
             for (gi, jp) in panels.clone().enumerate() {
                 let b = block(jp, kc0);
-                let ahead = if knob(4) == 0 { PF_AHEAD } else { knob(4) };
-                let next = block_at((kc0 / KCH) * gw + gi + ahead);
+                let next = block_at((kc0 / KCH) * gw + gi + PF_AHEAD);
                 let mut t = t0;
                 let mut call = 0;
                 while t < t1 {
@@ -440,27 +449,11 @@ mod x86 {
                     let two = t + 1 < t1;
                     if two {
                         let a1 = apack.add(((t + 1) * kblocks + kc0) * 512);
-                        if knob(1) > 0 {
-                            tile_2x2_apf(a0, a1, b as *const u16, c, kch, first, pf, np);
-                        } else {
-                            tile_2x2(a0, a1, b as *const u16, c, kch, first, pf, np);
-                        }
+                        tile_2x2(a0, a1, b as *const u16, c, kch, first, pf, np);
                     } else {
                         tile_1x2(a0, b as *const u16, c, kch, first, pf, np);
                     }
-                    if last && knob(3) == 2 {
-                        static mut DUMMY: [f32; 4096] = [0.0; 4096];
-                        finish(
-                            c,
-                            bias,
-                            std::ptr::addr_of_mut!(DUMMY) as *mut f32,
-                            32,
-                            32,
-                            0,
-                            0,
-                            epi,
-                        );
-                    } else if last && knob(3) == 0 {
+                    if last {
                         finish(c, bias, out, m, n, t * 16, jp * NP, epi);
                     }
                     t += if two { 2 } else { 1 };
@@ -578,111 +571,6 @@ mod x86 {
             cs = in(reg) CSTRIDE,
             s = in(reg) 64usize,
             np = in(reg) np,
-            t = out(reg) _,
-            pf = inout(reg) pf => _,
-            a0 = inout(reg) a0 => _,
-            a1 = inout(reg) a1 => _,
-            b = inout(reg) b => _,
-            n = inout(reg) kch => _,
-            options(nostack),
-        );
-    }
-
-    /// C (32 x 32 f32 at `c`, row stride 128 B) (+)= A0/A1 tiles x B tiles
-    /// over `kch` k-blocks, issuing `np` `prefetcht1` lines from `pf` per
-    /// k-block (into L2: a core keeps more L2 misses than L1 misses in
-    /// flight, and DRAM streaming with two threads measured 22-23 GB/s with
-    /// `prefetcht1` against 16-19 GB/s with `prefetcht0`).
-    #[allow(clippy::too_many_arguments)]
-    #[inline(always)]
-    unsafe fn tile_2x2_apf(
-        a0: *const u16,
-        a1: *const u16,
-        b: *const u16,
-        c: *mut f32,
-        kch: usize,
-        zero: bool,
-        pf: *const u8,
-        np: usize,
-    ) {
-        asm!(
-            "test {zero:e}, {zero:e}",
-            "jz 2f",
-            "tilezero tmm0",
-            "tilezero tmm1",
-            "tilezero tmm2",
-            "tilezero tmm3",
-            "jmp 3f",
-            "2:",
-            "tileloadd tmm0, [{c} + {cs}*1]",
-            "tileloadd tmm1, [{c} + {cs}*1 + 64]",
-            "tileloadd tmm2, [{c} + {cs}*1 + 2048]",
-            "tileloadd tmm3, [{c} + {cs}*1 + 2112]",
-            "3:",
-            "tileloadd tmm4, [{a0} + {s}*1]",
-            "tileloadd tmm6, [{b} + {s}*1]",
-            "tileloadd tmm5, [{a1} + {s}*1]",
-            "tileloadd tmm7, [{b} + {s}*1 + 1024]",
-            "tdpbf16ps tmm0, tmm4, tmm6",
-            "mov {t}, {np}",
-            "test {t}, {t}",
-            "jz 5f",
-            "4:",
-            "prefetcht1 [{pf}]",
-            "add {pf}, 64",
-            "dec {t}",
-            "jnz 4b",
-            "5:",
-            "tdpbf16ps tmm1, tmm4, tmm7",
-            "prefetcht0 [{a0} + {ad} + 0]",
-            "prefetcht0 [{a1} + {ad} + 0]",
-            "prefetcht0 [{a0} + {ad} + 64]",
-            "prefetcht0 [{a1} + {ad} + 64]",
-            "prefetcht0 [{a0} + {ad} + 128]",
-            "prefetcht0 [{a1} + {ad} + 128]",
-            "prefetcht0 [{a0} + {ad} + 192]",
-            "prefetcht0 [{a1} + {ad} + 192]",
-            "prefetcht0 [{a0} + {ad} + 256]",
-            "prefetcht0 [{a1} + {ad} + 256]",
-            "prefetcht0 [{a0} + {ad} + 320]",
-            "prefetcht0 [{a1} + {ad} + 320]",
-            "prefetcht0 [{a0} + {ad} + 384]",
-            "prefetcht0 [{a1} + {ad} + 384]",
-            "prefetcht0 [{a0} + {ad} + 448]",
-            "prefetcht0 [{a1} + {ad} + 448]",
-            "prefetcht0 [{a0} + {ad} + 512]",
-            "prefetcht0 [{a1} + {ad} + 512]",
-            "prefetcht0 [{a0} + {ad} + 576]",
-            "prefetcht0 [{a1} + {ad} + 576]",
-            "prefetcht0 [{a0} + {ad} + 640]",
-            "prefetcht0 [{a1} + {ad} + 640]",
-            "prefetcht0 [{a0} + {ad} + 704]",
-            "prefetcht0 [{a1} + {ad} + 704]",
-            "prefetcht0 [{a0} + {ad} + 768]",
-            "prefetcht0 [{a1} + {ad} + 768]",
-            "prefetcht0 [{a0} + {ad} + 832]",
-            "prefetcht0 [{a1} + {ad} + 832]",
-            "prefetcht0 [{a0} + {ad} + 896]",
-            "prefetcht0 [{a1} + {ad} + 896]",
-            "prefetcht0 [{a0} + {ad} + 960]",
-            "prefetcht0 [{a1} + {ad} + 960]",
-            "tdpbf16ps tmm2, tmm5, tmm6",
-            "tdpbf16ps tmm3, tmm5, tmm7",
-            "add {a0}, 1024",
-            "add {a1}, 1024",
-            "add {b}, 2048",
-            "dec {n}",
-            "jnz 3b",
-            "tilestored [{c} + {cs}*1], tmm0",
-            "tilestored [{c} + {cs}*1 + 64], tmm1",
-            "tilestored [{c} + {cs}*1 + 2048], tmm2",
-            "tilestored [{c} + {cs}*1 + 2112], tmm3",
-            zero = in(reg) zero as u32,
-            c = in(reg) c,
-            cs = in(reg) CSTRIDE,
-            s = in(reg) 64usize,
-            np = in(reg) np,
-            ad = in(reg) knob(1) * 1024,
             t = out(reg) _,
             pf = inout(reg) pf => _,
             a0 = inout(reg) a0 => _,

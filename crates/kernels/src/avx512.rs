@@ -4,15 +4,34 @@
 //! Design (GotoBLAS-style, sized for Sapphire Rapids: 32 zmm registers,
 //! 48 KiB L1d, 2 MiB L2):
 //! - weights packed once into column panels of `NR = 32` (two zmm) x all of
-//!   K, `[panel][k][32]`, zero padded past `n`;
+//!   K, `[panel][k][32]`, zero padded past `n`, in huge pages;
 //! - activations packed per call into row blocks of `MR = 12`,
 //!   `[block][k][12]`, so the micro-kernel broadcasts from one pointer;
-//! - micro-kernel: 12 x 32 accumulators (24 zmm), one FMA chain per output
+//! - micro-kernel: 12 x 32 accumulators (24 zmm, no spills: the loop is
+//!   2 B loads, 12 `vbroadcastss`, 24 FMAs), one FMA chain per output
 //!   element and K block, in k order, then added to the running sum;
 //! - K blocked by `KC = 128` (a 16 KiB weight micro-panel stays in L1 while
-//!   all row blocks pass over it; 128 measured slightly faster than 256 in 2
-//!   of 2 paired runs), rows blocked by `MC = 192`;
-//! - work units of `MC` rows x 128 columns, taken dynamically by the pool.
+//!   all row blocks pass over it), rows blocked by `MC = 192`;
+//! - each micro-kernel call `prefetcht1`s its share of the unit's next
+//!   micro-panel, which comes from DRAM (11.4 -> 10.1 ms on one core for a
+//!   1280 x 3840 layer at M = 152);
+//! - work units of `MC` rows x 4 panels (128 columns), taken dynamically;
+//!   wider (up to 16 panels) where the packed activations exceed 1 MiB
+//!   (M = 152, K = 5120), 8 panels at large M, so each unit's re-read of
+//!   the activations is shared by more columns (M = 4864: 262-270 ->
+//!   266-281 GFLOP/s in 2 paired runs);
+//! - partial K sums live in a compact per-thread buffer (<= 96 KiB per
+//!   unit at 4 panels), not in `out`: `out` rows are n floats apart, so
+//!   reloading partials there every K block cost a TLB page per row and, at
+//!   large M, DRAM traffic (M = 152 step: 250-295 -> 209-225 ms in 2 paired
+//!   runs). `out` is written once, finished, with the epilogue applied in
+//!   registers (AddTo reads the residual there only then).
+//!
+//! Measured (2 vCPUs, 2026-12-12, noisy shared VM): the micro-kernel runs at
+//! ~155 GFLOP/s on one core while a register-only 12 x 32 FMA loop ran at
+//! ~172 at the same time, so the kernel is within ~10% of the core; KC of
+//! 192, 256 or 384 changed nothing measurable (< 3%); prefetching
+//! activations into L1 did not help.
 //!
 //! Each output element is computed by exactly one thread as the same sum
 //! `((b + S_0) + S_1) + ...` of K-block FMA chains `S_i`, so results are
@@ -39,12 +58,13 @@ const MC: usize = 16 * MR;
 /// Column panels per work unit (128 columns).
 #[cfg(target_arch = "x86_64")]
 const GROUP: usize = 4;
-
-// TEMPORARY tuning knob.
+/// At most this many column panels per work unit (512 columns).
 #[cfg(target_arch = "x86_64")]
-fn pf_knob() -> usize {
-    crate::amx::KNOBS[5].load(Ordering::Relaxed)
-}
+const MAX_GROUP: usize = 16;
+/// Packed activations up to this size stay in L2 from one unit to the
+/// next.
+#[cfg(target_arch = "x86_64")]
+const A_RESIDENT: usize = 1 << 20;
 
 /// Packs `w` (`[k, n]` row-major) into `[panel][k][NR]`, optionally rounding
 /// every weight to bf16 first.
@@ -85,12 +105,25 @@ pub(crate) fn forward(
     let panels = div_ceil(n, NR);
     let mut scratch = pool.lock_scratch();
     let apack = SendPtr::new(scratch.a.ensure(blocks * k * MR * 4) as *mut f32);
-    // Partial K sums live in `out` itself, except for AddTo, where `out`
-    // holds the residual until the finished sum is added: then each thread
-    // keeps its unit's partials in its own slot.
-    let ldp = GROUP * NR;
+    // Column panels per work unit. Each unit streams its rows' packed
+    // activations once per K block; where they outgrow L2 (M = 152,
+    // K = 5120: 3.1 MB) wider units cut those re-reads, and at large M
+    // (several row chunks) units of 256 columns halve them.
+    let group = if blocks * MR > MC {
+        2 * GROUP
+    } else if blocks * k * MR * 4 > A_RESIDENT {
+        div_ceil(panels, 2 * pool.threads()).clamp(GROUP, MAX_GROUP)
+    } else {
+        GROUP
+    };
+    let ldp = group * NR;
     let slot = MC.min(blocks * MR) * ldp;
-    let partials = if epi == Epilogue::AddTo && k > KC {
+    // Partial K sums between K blocks: in each thread's own compact slot
+    // (L2-resident), not in `out`, whose rows are n floats apart (a TLB
+    // page per row and, at large M, lines that come back from DRAM every
+    // K block); AddTo needs it anyway, `out` holds the residual until the
+    // finished sum is added. `out` is written once, finished.
+    let partials = if k > KC {
         SendPtr::new(scratch.c.ensure(pool.threads() * slot * 4) as *mut f32)
     } else {
         SendPtr::new(std::ptr::null_mut())
@@ -103,7 +136,7 @@ pub(crate) fn forward(
     // Work units: MC rows x GROUP panels; small enough that a descheduled
     // thread holds up little, big enough to amortise the hand-out.
     let row_chunks = div_ceil(blocks, MC / MR);
-    let col_groups = div_ceil(panels, GROUP);
+    let col_groups = div_ceil(panels, group);
     let units = row_chunks * col_groups;
     let next_pack = AtomicUsize::new(0);
     let packed_blocks = AtomicUsize::new(0);
@@ -142,7 +175,7 @@ pub(crate) fn forward(
             }
             let (rc, cg) = (u / col_groups, u % col_groups);
             let rows = rc * (MC / MR)..((rc + 1) * (MC / MR)).min(blocks);
-            let cols = cg * GROUP..((cg + 1) * GROUP).min(panels);
+            let cols = cg * group..((cg + 1) * group).min(panels);
             // SAFETY: the CPU has AVX-512F (checked when the kernel was
             // chosen); pointers and sizes come from checked slices.
             unsafe {
@@ -152,6 +185,7 @@ pub(crate) fn forward(
                     biasp.get(),
                     outp.get(),
                     part,
+                    ldp,
                     m,
                     k,
                     n,
@@ -201,6 +235,7 @@ unsafe fn compute(
     bias: *const f32,
     out: *mut f32,
     partials: Option<*mut f32>,
+    ldp: usize,
     m: usize,
     k: usize,
     n: usize,
@@ -239,11 +274,7 @@ unsafe fn compute(
                     None
                 };
                 let calls = div_ceil(mc, MR);
-                let lines = if pf_knob() == 1 {
-                    0
-                } else {
-                    div_ceil(KC * NR * 4 / 64, calls)
-                };
+                let lines = div_ceil(KC * NR * 4 / 64, calls);
                 let mut call = 0;
                 let mut ib = 0;
                 while ib < mc {
@@ -260,10 +291,7 @@ unsafe fn compute(
                     let a = apack.add((row / MR) * k * MR + pc * MR);
                     let d = out.add(row * n + jp * NR);
                     let (c, ldc) = match partials {
-                        Some(p) => (
-                            p.add((row - row0) * GROUP * NR + (jp - panels.start) * NR),
-                            GROUP * NR,
-                        ),
+                        Some(p) => (p.add((row - row0) * ldp + (jp - panels.start) * NR), ldp),
                         None => (d, n),
                     };
                     let f = Finish {

@@ -7,7 +7,11 @@
 //! those: `out[m, n] = x[m, k] @ w[k, n] + b` with weights fixed at load.
 //!
 //! - [`PackedLinear`]: one linear layer, its weights laid out once at load
-//!   for the kernel that runs it.
+//!   for the kernel that runs it; [`PackedLinear::forward_with`] also
+//!   applies an [`Epilogue`] (GELU, residual add) before storing, so the
+//!   model never re-reads a matmul's output.
+//! - [`gelu_tanh`], [`gelu_tanh_inplace`]: the model's tanh GELU, the same
+//!   bits on every path.
 //! - [`Pool`]: the persistent worker threads the kernels run on.
 //! - [`cpu_features`]: what the CPU offers and which [`Kernel`] each
 //!   [`Precision`] uses; every choice is made at run time.
@@ -15,8 +19,8 @@
 //! Kernels: [`Precision::F32`] (exact mode) runs an AVX-512 kernel where the
 //! CPU has AVX-512F, else the portable `gemm` crate. [`Precision::Bf16`]
 //! (fast mode: weights and activations rounded to bf16, f32 accumulation)
-//! runs AMX `tdpbf16ps` where the CPU has AMX and Linux grants the tile
-//! state, else computes in f32 on the bf16-rounded numbers (AVX-512 or
+//! runs AMX `tdpbf16ps` where the CPU has AMX (and AVX-512F) and Linux
+//! grants the tile state, else computes in f32 on the bf16-rounded numbers (AVX-512 or
 //! portable), which gives AMX's numbers up to f32 summation order.
 //!
 //! ```
@@ -50,24 +54,6 @@ pub use pool::Pool;
 
 use scratch::AVec;
 
-/// TEMPORARY stats.
-#[doc(hidden)]
-pub fn __stats() -> [usize; 6] {
-    let mut r = [0; 6];
-    #[cfg(target_arch = "x86_64")]
-    for (i, v) in r.iter_mut().enumerate() {
-        *v = amx::STATS[i].swap(0, std::sync::atomic::Ordering::Relaxed);
-    }
-    r
-}
-
-/// TEMPORARY tuning knob (removed before hand-off).
-#[doc(hidden)]
-pub fn __knob(i: usize, v: usize) {
-    #[cfg(target_arch = "x86_64")]
-    amx::KNOBS[i].store(v, std::sync::atomic::Ordering::Relaxed);
-}
-
 /// The number format of a layer's weights and products.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Precision {
@@ -95,7 +81,8 @@ pub enum Kernel {
     F32Avx512,
     /// f32, the `gemm` crate (AVX2/FMA, NEON or scalar, chosen by `gemm`).
     F32Portable,
-    /// bf16 weights in AMX tile layout, `tdpbf16ps`.
+    /// bf16 weights in AMX tile layout, `tdpbf16ps` (packing and epilogues
+    /// use AVX-512F, which every AMX CPU has).
     Bf16Amx,
     /// bf16-rounded weights and activations, multiplied by the AVX-512 f32
     /// kernel (weights stored widened to f32).

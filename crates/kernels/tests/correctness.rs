@@ -24,8 +24,9 @@ const BF16_TOL: f64 = 1e-5;
 const BF16_VS_F32_TOL: f64 = 3e-2;
 
 /// (m, k, n, with bias): the model's widths (k 96/128/1280/5120, n 4 ... 3840),
-/// its row counts (1, 3, 17, 36, 116, 300 > one row block of the f32 kernel),
-/// and odd sizes that are multiples of neither 12, 16 nor 32.
+/// its row counts (1, 3, 17, 36, 116, 300 > one row block of the f32 kernel,
+/// 613 > one row block of the AMX kernel), and odd sizes that are multiples
+/// of neither 12, 16 nor 32.
 const SHAPES: &[(usize, usize, usize, bool)] = &[
     (1, 96, 4, true),
     (3, 128, 18, false),
@@ -37,6 +38,10 @@ const SHAPES: &[(usize, usize, usize, bool)] = &[
     (36, 1280, 3840, true),
     (116, 1280, 1280, false),
     (13, 5120, 96, true),
+    // More than 512 rows: several AMX row blocks.
+    (613, 160, 70, true),
+    // Activations larger than L2 at small M: wider work units.
+    (50, 5120, 600, true),
 ];
 
 struct Case {

@@ -204,6 +204,10 @@ pub(crate) fn forward(
 /// `x` holds `m * k` floats, `dst` has room for `k * MR`.
 #[cfg(target_arch = "x86_64")]
 unsafe fn pack_block(x: *const f32, m: usize, k: usize, blk: usize, dst: *mut f32, round: bool) {
+    if !round {
+        // SAFETY: this kernel only runs where the CPU has AVX-512F.
+        return pack_block_f32(x, m, k, blk, dst);
+    }
     let dst = std::slice::from_raw_parts_mut(dst, k * MR);
     for r in 0..MR {
         let row = blk * MR + r;
@@ -222,6 +226,44 @@ unsafe fn pack_block(x: *const f32, m: usize, k: usize, blk: usize, dst: *mut f3
             for p in 0..k {
                 dst[p * MR + r] = 0.0;
             }
+        }
+    }
+}
+
+/// [`pack_block`] without rounding: 16 values of k of the block's rows at a
+/// time through a register transpose (the scalar loop was ~5% of the f32
+/// kernel's time at M = 152).
+///
+/// # Safety
+/// As [`pack_block`], and AVX-512F present.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn pack_block_f32(x: *const f32, m: usize, k: usize, blk: usize, dst: *mut f32) {
+    use std::arch::x86_64::*;
+    const _: () = assert!(MR <= 16);
+    let rows = MR.min(m - blk * MR);
+    let src = x.add(blk * MR * k);
+    let keep: u16 = (1 << MR) - 1;
+    let mut p0 = 0;
+    while p0 + 16 <= k {
+        let r: [__m512; 16] = std::array::from_fn(|i| {
+            if i < rows {
+                _mm512_loadu_ps(src.add(i * k + p0))
+            } else {
+                _mm512_setzero_ps()
+            }
+        });
+        let cols = crate::simd::transpose16(r);
+        // Column c holds value p0 + c of every row: one MR-float row of the
+        // packed block (rows past `rows` are the zero vectors).
+        for (c, col) in cols.iter().enumerate() {
+            _mm512_mask_storeu_ps(dst.add((p0 + c) * MR), keep, *col);
+        }
+        p0 += 16;
+    }
+    for p in p0..k {
+        for r in 0..MR {
+            *dst.add(p * MR + r) = if r < rows { *src.add(r * k + p) } else { 0.0 };
         }
     }
 }

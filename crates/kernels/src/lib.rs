@@ -43,6 +43,8 @@ mod cpu;
 mod pool;
 mod portable;
 mod scratch;
+#[cfg(target_arch = "x86_64")]
+pub mod simd;
 mod util;
 
 use std::fmt;

@@ -8,6 +8,7 @@ use std::arch::x86_64::*;
 /// # Safety
 /// The CPU must have AVX-512F: call it from a function with
 /// `#[target_feature(enable = "avx512f")]`, or in `unsafe` after checking.
+#[inline]
 #[target_feature(enable = "avx512f")]
 pub fn transpose16(r: [__m512; 16]) -> [__m512; 16] {
     // Pairs of rows interleaved by 32 bits, then by 64 bits: `u[4g + i]`

@@ -215,3 +215,24 @@ fn fused_pass_matches_reference_tiny() {
 fn fused_pass_matches_reference_other_shapes() {
     check_fused_pass("tiny-alt");
 }
+
+/// A first pass over other windows than the second pass's is a clear error on
+/// every backend, not a panic or a silent mix of windows.
+#[test]
+fn second_pass_rejects_a_first_pass_of_another_batch() {
+    for backend in EXACT {
+        let case = load("tiny", backend);
+        let b = case.batch;
+        let first = case.model.first_pass(b, &case.frames_at(0)).unwrap();
+        let one = first.split().unwrap().remove(0);
+        let err = case
+            .model
+            .second_pass(&case.inputs(), &one)
+            .expect_err("a 1-window first pass for a multi-window second pass");
+        let msg = err.to_string();
+        assert!(
+            msg.contains("1 windows") && msg.contains(&format!("{b} windows")),
+            "{backend:?}: {msg}"
+        );
+    }
+}

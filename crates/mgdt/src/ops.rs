@@ -266,28 +266,26 @@ thread_local! {
         const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
-/// One head of one segment: for the `n`-th query `qi` of `queries` (indices
-/// into the mask's rows), `out(n) = softmax(mask_qi(q(n) k^T / sqrt(key_size))) v`.
+/// One head of one segment: for the `n`-th query `qi` of `job.queries`
+/// (indices into the mask's rows), `out(n) = softmax(mask_qi(q(n) k^T /
+/// sqrt(key_size))) v`.
 ///
-/// `q_ptr(n)` and `out_ptr(n)` point at the `n`-th query's `key_size` values.
+/// The `n`-th query's values and output are at `job.q` and `job.out` row `n`.
 /// `KS` is the key size when known at compile time (64, the released
 /// model's), so the head's vectors live in registers; 0 means "read
 /// `key_size`". `ACC` (`KS`, or [`MAX_KS`] with `KS = 0`) sizes the
 /// accumulators.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 unsafe fn attend_head<const FMA: bool, const KS: usize, const ACC: usize>(
     key_size: usize,
-    keys: KeyRows,
-    values: KeyRows,
-    mask: &SegmentMask,
-    queries: std::ops::Range<usize>,
-    q_ptr: &dyn Fn(usize) -> *const f32,
-    out_ptr: &dyn Fn(usize) -> *mut f32,
+    job: &HeadJob<'_>,
     kt: &mut Vec<f32>,
     s: &mut Vec<f32>,
 ) {
     let key_size = if KS > 0 { KS } else { key_size };
+    let (keys, values, mask, queries) = (job.keys, job.values, job.mask, job.queries.clone());
+    let q_ptr = |n: usize| job.q.ptr.add(n * job.q.stride);
+    let out_ptr = |n: usize| (job.out.ptr as *mut f32).add(n * job.out.stride);
     let nk = keys.len();
     let nkp = nk.div_ceil(LANES) * LANES;
     if kt.len() < key_size * nkp {
@@ -581,22 +579,16 @@ pub(crate) const MAX_KS: usize = 256;
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
-#[allow(clippy::too_many_arguments)]
 unsafe fn attend_head_avx512(
     key_size: usize,
-    keys: KeyRows,
-    values: KeyRows,
-    mask: &SegmentMask,
-    queries: std::ops::Range<usize>,
-    q_ptr: &dyn Fn(usize) -> *const f32,
-    out_ptr: &dyn Fn(usize) -> *mut f32,
+    job: &HeadJob<'_>,
     kt: &mut Vec<f32>,
     s: &mut Vec<f32>,
 ) {
     if key_size == 64 {
-        attend_head::<true, 64, 64>(key_size, keys, values, mask, queries, q_ptr, out_ptr, kt, s)
+        attend_head::<true, 64, 64>(key_size, job, kt, s)
     } else {
-        attend_head::<true, 0, MAX_KS>(key_size, keys, values, mask, queries, q_ptr, out_ptr, kt, s)
+        attend_head::<true, 0, MAX_KS>(key_size, job, kt, s)
     }
 }
 
@@ -626,37 +618,15 @@ pub(crate) unsafe fn attention(pool: &Pool, key_size: usize, jobs: &[HeadJob<'_>
     let fast = has_avx512();
     pool.run(jobs.len(), |i| {
         let job = &jobs[i];
-        let q_ptr = |qi: usize| job.q.ptr.add(qi * job.q.stride);
-        let out_ptr = |qi: usize| (job.out.ptr as *mut f32).add(qi * job.out.stride);
         ATTN_SCRATCH.with(|cell| {
             let (kt, s) = &mut *cell.borrow_mut();
             #[cfg(target_arch = "x86_64")]
             if fast {
-                attend_head_avx512(
-                    key_size,
-                    job.keys,
-                    job.values,
-                    job.mask,
-                    job.queries.clone(),
-                    &q_ptr,
-                    &out_ptr,
-                    kt,
-                    s,
-                );
+                attend_head_avx512(key_size, job, kt, s);
                 return;
             }
             let _ = fast;
-            attend_head::<false, 0, MAX_KS>(
-                key_size,
-                job.keys,
-                job.values,
-                job.mask,
-                job.queries.clone(),
-                &q_ptr,
-                &out_ptr,
-                kt,
-                s,
-            );
+            attend_head::<false, 0, MAX_KS>(key_size, job, kt, s);
         });
     });
 }
@@ -803,20 +773,8 @@ mod tests {
                     match build {
                         0 => attention(&pool, ks, std::slice::from_ref(&job)),
                         _ => {
-                            let q_ptr = |n: usize| job.q.ptr.add(n * stride);
-                            let out_ptr = |n: usize| (job.out.ptr as *mut f32).add(n * ks);
                             let (mut kt, mut s) = (Vec::new(), Vec::new());
-                            attend_head::<false, 0, MAX_KS>(
-                                ks,
-                                keys,
-                                values,
-                                &mask,
-                                0..nq,
-                                &q_ptr,
-                                &out_ptr,
-                                &mut kt,
-                                &mut s,
-                            );
+                            attend_head::<false, 0, MAX_KS>(ks, &job, &mut kt, &mut s);
                         }
                     }
                 }

@@ -13,6 +13,12 @@
 //!
 //! The results equal the full [`MultiGameDecisionTransformer::forward`] up to
 //! f32 summation order (the tests hold them to 1e-5).
+//!
+//! Two implementations of the same passes: on candle tensors here (the
+//! unpacked backend), and on plain buffers in `sliced` for the packed
+//! backends (every window's rows in one matrix per block, fused key-value
+//! matmul, the element-wise work and attention in `ops`, a reused
+//! workspace). The parity tests hold both to the reference.
 
 use std::borrow::Cow;
 use std::sync::Arc;

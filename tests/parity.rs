@@ -231,7 +231,7 @@ fn second_pass_rejects_a_first_pass_of_another_batch() {
             .expect_err("a 1-window first pass for a multi-window second pass");
         let msg = err.to_string();
         assert!(
-            msg.contains("1 windows") && msg.contains(&format!("{b} windows")),
+            msg.contains("covers 1 window(s)") && msg.contains(&format!("has {b} window(s)")),
             "{backend:?}: {msg}"
         );
     }

@@ -795,27 +795,34 @@ mod tests {
     #[test]
     fn layer_norm_matches_f64() {
         let pool = Pool::new(2).unwrap();
-        let d = 37;
-        let rows = 40;
-        let x: Vec<f32> = (0..rows * d)
-            .map(|i| ((i * 7919) % 113) as f32 * 0.1 - 5.0)
-            .collect();
-        let scale: Vec<f32> = (0..d).map(|i| 0.5 + i as f32 * 0.03).collect();
-        let offset: Vec<f32> = (0..d).map(|i| i as f32 * -0.01).collect();
-        let mut out = vec![0f32; rows * d];
-        layer_norm(&pool, &x, &scale, &offset, &mut out);
-        for r in 0..rows {
-            let row: Vec<f64> = x[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
-            let mean = row.iter().sum::<f64>() / d as f64;
-            let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / d as f64;
-            for i in 0..d {
-                let want =
-                    (row[i] - mean) / (var + 1e-5).sqrt() * scale[i] as f64 + offset[i] as f64;
-                let got = out[r * d + i] as f64;
-                assert!(
-                    (got - want).abs() < 1e-5,
-                    "row {r} col {i}: {got} vs {want}"
-                );
+        // 37: remainder only; 150: two 64-wide partial-sum chunks and a remainder.
+        for d in [37usize, 150] {
+            let rows = 40;
+            let x: Vec<f32> = (0..rows * d)
+                .map(|i| ((i * 7919) % 113) as f32 * 0.1 - 5.0)
+                .collect();
+            let scale: Vec<f32> = (0..d).map(|i| 0.5 + i as f32 * 0.03).collect();
+            let offset: Vec<f32> = (0..d).map(|i| i as f32 * -0.01).collect();
+            // The build this CPU dispatches to, on the pool, and the portable one.
+            let mut pooled = vec![0f32; rows * d];
+            layer_norm(&pool, &x, &scale, &offset, &mut pooled);
+            let mut portable = vec![0f32; rows * d];
+            layer_norm_rows::<false>(&x, &scale, &offset, &mut portable, 0, rows);
+            for (build, out) in [("dispatched", &pooled), ("portable", &portable)] {
+                for r in 0..rows {
+                    let row: Vec<f64> = x[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
+                    let mean = row.iter().sum::<f64>() / d as f64;
+                    let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / d as f64;
+                    for i in 0..d {
+                        let want = (row[i] - mean) / (var + 1e-5).sqrt() * scale[i] as f64
+                            + offset[i] as f64;
+                        let got = out[r * d + i] as f64;
+                        assert!(
+                            (got - want).abs() < 1e-5,
+                            "{build}, d {d}, row {r} col {i}: {got} vs {want}"
+                        );
+                    }
+                }
             }
         }
     }

@@ -62,7 +62,7 @@ impl PrefixCache {
         if self.windows.len() != batch || self.layers != c.num_layers || self.attn != c.attn_size()
         {
             return Err(Error::Config(format!(
-                "the first pass covers {} windows of {} blocks, this pass has {batch} windows of {}",
+                "the first pass covers {} window(s) of a {}-block model, this pass has {batch} window(s) of a {}-block model",
                 self.windows.len(),
                 self.layers,
                 c.num_layers

@@ -30,16 +30,35 @@ const P5: f32 = 1.0 / 120.0;
 const P6: f32 = 1.0 / 720.0;
 const P7: f32 = 1.0 / 5040.0;
 
-/// `exp(z)` for `z <= 0`, accurate to a few ulp; `z` below -87 gives ~0.
+/// `exp(z)` for `z <= 0`, accurate to a few ulp, vectorisable; `z` below
+/// -87 gives exactly 0 (so masked attention logits weigh nothing, as with
+/// libm's `exp`). Shared by the GELU here and the model's softmax.
+///
+/// ```
+/// use mgdt_kernels::exp_nonpositive;
+/// assert_eq!(exp_nonpositive(0.0), 1.0);
+/// assert!((exp_nonpositive(-1.0) - (-1.0f32).exp()).abs() < 1e-7);
+/// assert_eq!(exp_nonpositive(-1e30), 0.0);
+/// ```
 #[inline(always)]
-fn exp_nonpositive(z: f32) -> f32 {
+pub fn exp_nonpositive(z: f32) -> f32 {
+    let tiny = z < EXP_MIN;
     let z = z.max(EXP_MIN);
-    let k = (z * LOG2E + MAGIC) - MAGIC;
+    // Adding MAGIC leaves the integer k in the low mantissa bits, so it is
+    // read from the bits: an `as i32` cast saturates, which the compiler
+    // cannot vectorise.
+    let kf = z * LOG2E + MAGIC;
+    let ki = kf.to_bits() as i32 - MAGIC.to_bits() as i32;
+    let k = kf - MAGIC;
     let r = (z - k * LN2_HI) - k * LN2_LO;
     // exp(r) on |r| <= ln2/2: Taylor to degree 7 (relative error < 2e-9).
     let p = 1.0 + r * (1.0 + r * (P2 + r * (P3 + r * (P4 + r * (P5 + r * (P6 + r * P7))))));
-    let scale = f32::from_bits(((k as i32 + 127) as u32) << 23);
-    p * scale
+    let scale = f32::from_bits(((ki + 127) as u32) << 23);
+    if tiny {
+        0.0
+    } else {
+        p * scale
+    }
 }
 
 /// The tanh-approximated GELU `0.5 x (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3)))`
@@ -254,6 +273,22 @@ pub(crate) mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn exp_is_accurate_and_exactly_zero_far_below() {
+        let mut z = -87.0f32;
+        while z <= 0.0 {
+            let (got, want) = (exp_nonpositive(z) as f64, (z as f64).exp());
+            assert!(
+                (got - want).abs() <= 1e-6 * want,
+                "exp({z}) = {got}, want {want}"
+            );
+            z += 0.0137;
+        }
+        for z in [-87.01f32, -100.0, -1e30, f32::NEG_INFINITY] {
+            assert_eq!(exp_nonpositive(z), 0.0, "exp({z})");
+        }
+    }
 
     fn gelu_f64(x: f64) -> f64 {
         let u = (2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x);

@@ -49,7 +49,7 @@ mod util;
 
 use std::fmt;
 
-pub use activation::{gelu_tanh, gelu_tanh_inplace};
+pub use activation::{exp_nonpositive, gelu_tanh, gelu_tanh_inplace};
 pub use bf16::{bf16_bits_to_f32, f32_to_bf16_bits, round_to_bf16};
 pub use cpu::{cpu_features, CpuFeatures};
 pub use pool::Pool;

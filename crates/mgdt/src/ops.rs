@@ -12,39 +12,7 @@
 //! the same order, except that the AVX-512 build fuses `a + b * c` into one
 //! FMA; within one machine results never depend on the thread count.
 
-use mgdt_kernels::Pool;
-
-/// `exp(z)` for `z <= 0`, accurate to a few ulp; `z` below -87 gives exactly
-/// 0 (so masked attention logits weigh nothing, as with libm's `exp`).
-#[inline(always)]
-fn exp_nonpositive(z: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
-    // Round to nearest without a libm call (valid for |x| < 2^22): adding
-    // 1.5 * 2^23 leaves the integer in the low mantissa bits, so k is also
-    // read from the bits (an `as i32` cast saturates, which does not vectorise).
-    const MAGIC: f32 = 12_582_912.0;
-    let tiny = z < -87.0;
-    let z = z.max(-87.0);
-    let kf = z * LOG2E + MAGIC;
-    let ki = kf.to_bits() as i32 - MAGIC.to_bits() as i32;
-    let k = kf - MAGIC;
-    let r = (z - k * LN2_HI) - k * LN2_LO;
-    // exp(r) on |r| <= ln2/2: Taylor to degree 7 (relative error < 2e-9).
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (1.0 / 6.0
-                    + r * (1.0 / 24.0
-                        + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
-    let scale = f32::from_bits(((ki + 127) as u32) << 23);
-    if tiny {
-        0.0
-    } else {
-        p * scale
-    }
-}
+use mgdt_kernels::{exp_nonpositive, Pool};
 
 /// A raw pointer that may cross into pool jobs; every user writes disjoint
 /// ranges (documented at each use).
@@ -634,22 +602,6 @@ pub(crate) unsafe fn attention(pool: &Pool, key_size: usize, jobs: &[HeadJob<'_>
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn exp_is_accurate_and_exactly_zero_far_below() {
-        let mut z = -87.0f32;
-        while z <= 0.0 {
-            let (got, want) = (exp_nonpositive(z) as f64, (z as f64).exp());
-            assert!(
-                (got - want).abs() <= 1e-6 * want,
-                "exp({z}) = {got}, want {want}"
-            );
-            z += 0.0137;
-        }
-        for z in [-87.01f32, -100.0, -1e30, f32::NEG_INFINITY] {
-            assert_eq!(exp_nonpositive(z), 0.0, "exp({z})");
-        }
-    }
 
     /// A reproducible value in [-1, 1).
     fn noise(i: usize, seed: usize) -> f32 {

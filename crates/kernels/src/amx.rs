@@ -55,7 +55,7 @@
 //! work unit of a job and releases the tiles at the end, so a pool thread
 //! never holds AMX state between jobs.
 
-use crate::bf16::f32_to_bf16_bits;
+use crate::bf16::{bf16_bits_to_f32, f32_to_bf16_bits};
 use crate::scratch::AVec;
 
 /// Columns per weight panel (two 16-column tiles).
@@ -63,12 +63,14 @@ pub(crate) const NP: usize = 32;
 /// k values per tile (32 bf16 = 64 bytes per tile row).
 pub(crate) const KB: usize = 32;
 
-/// Packs `w` (`[k, n]` row-major f32) into the AMX B-tile layout, rounding
-/// each weight to bf16 (ties to even).
-pub(crate) fn pack_weights(w: &[f32], k: usize, n: usize) -> AVec<u16> {
+/// Packs `w` (`[k, n]` row-major f32) into the AMX B-tile layout, as `P`
+/// bf16 parts per weight (ties to even): `P = 1` is the weight rounded to
+/// bf16 (fast mode); `P = 3` is the split of [`split`] (exact mode), the
+/// parts of one (panel, k-block) side by side, part-major.
+pub(crate) fn pack_weights<const P: usize>(w: &[f32], k: usize, n: usize) -> AVec<u16> {
     let panels = n.div_ceil(NP);
     let kblocks = k.div_ceil(KB);
-    let mut packed = AVec::<u16>::zeroed(panels * kblocks * 2 * 16 * 32);
+    let mut packed = AVec::<u16>::zeroed(panels * kblocks * P * 2 * 16 * 32);
     let dst = packed.as_mut_slice();
     for p in 0..k {
         let (kb, kk) = (p / KB, p % KB);
@@ -77,11 +79,29 @@ pub(crate) fn pack_weights(w: &[f32], k: usize, n: usize) -> AVec<u16> {
         for (j, &v) in row.iter().enumerate() {
             let (jp, jj) = (j / NP, j % NP);
             let (t, c) = (jj / 16, jj % 16);
-            let idx = ((((jp * kblocks + kb) * 2 + t) * 16 + rr) * 16 + c) * 2 + e;
-            dst[idx] = f32_to_bf16_bits(v);
+            let parts = split::<P>(v);
+            for (part, &bits) in parts.iter().enumerate() {
+                let idx = (((((jp * kblocks + kb) * P + part) * 2 + t) * 16 + rr) * 16 + c) * 2 + e;
+                dst[idx] = bits;
+            }
         }
     }
     packed
+}
+
+/// `v` as `P` bf16 values (bits) whose sum is `v`: the first is `v` rounded
+/// to bf16, each next one the rounded remainder. With `P = 3` the sum is
+/// exact for every finite f32 whose third part is a normal bf16 (|v| above
+/// ~1e-33): 8 + 8 + 8 significant bits cover f32's 24, and each remainder
+/// is exact in f32.
+pub(crate) fn split<const P: usize>(v: f32) -> [u16; P] {
+    let mut parts = [0u16; P];
+    let mut r = v;
+    for part in parts.iter_mut() {
+        *part = f32_to_bf16_bits(r);
+        r -= bf16_bits_to_f32(*part);
+    }
+    parts
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -119,6 +139,9 @@ mod x86 {
     /// them. 8 was faster than 16 in a register-only microbenchmark (2.0
     /// vs 1.85 TFLOP/s on one core: with 16, A and B no longer share L1).
     const KCH: usize = 8;
+    /// k-blocks per chunk for the three-part (exact) layout: a panel's
+    /// chunk of weights is three times as large per k-block.
+    const KCH3: usize = 4;
     /// f32 accumulator row stride in bytes (32 columns).
     const CSTRIDE: usize = NP * 4;
     /// Which block ahead of the current one (in a unit's order) the tile
@@ -219,13 +242,18 @@ mod x86 {
         }
     }
 
-    /// `out = epi(x @ w + bias)` on AMX. `bias` is padded to a multiple of
-    /// 32.
+    /// `out = epi(x @ w + bias)` on AMX, with `P` bf16 parts per weight and
+    /// per activation (`packed` from [`super::pack_weights`] with the same
+    /// `P`). `P = 1`: one product per k (fast mode). `P = 3`: the six
+    /// products of parts whose exponents sum to at most two steps below the
+    /// leading one (`a1 b1, a2 b1, a1 b2, a3 b1, a2 b2, a1 b3`), which leave
+    /// out terms below 2^-25 of each `a b` (exact mode: f32 accuracy).
+    /// `bias` is padded to a multiple of 32.
     ///
     /// Only called when [`crate::cpu_features`] found AMX and the OS granted
     /// tile permission.
     #[allow(clippy::too_many_arguments)]
-    pub(crate) fn forward(
+    pub(crate) fn forward<const P: usize>(
         packed: &AVec<u16>,
         bias: &[f32],
         k: usize,
@@ -239,7 +267,7 @@ mod x86 {
         let plan = Plan::new(m, n, k, pool.threads());
         let (kblocks, mtiles) = (plan.kblocks, plan.mtiles);
         let mut scratch = pool.lock_scratch();
-        let apack = SendPtr::new(scratch.a.ensure(mtiles * kblocks * 1024) as *mut u16);
+        let apack = SendPtr::new(scratch.a.ensure(mtiles * kblocks * 1024 * P) as *mut u16);
         let cslot = plan.cslot();
         let cbuf = SendPtr::new(scratch.c.ensure(pool.threads() * cslot * 4) as *mut f32);
         let xs = SendPtr::from_const(x.as_ptr());
@@ -268,8 +296,8 @@ mod x86 {
                 // floats; the AMX kernel is only chosen on CPUs with
                 // AVX-512F.
                 unsafe {
-                    let dst = apack.get().add(mt * kblocks * 512);
-                    pack_rows_avx512(xs.get(), m, k, mt, kbs, dst)
+                    let dst = apack.get().add(mt * kblocks * 512 * P);
+                    pack_rows_avx512::<P>(xs.get(), m, k, mt, kbs, dst)
                 };
                 packed_parts.fetch_add(1, Ordering::Release);
             }
@@ -296,7 +324,7 @@ mod x86 {
                         configure_tiles();
                         configured = true;
                     }
-                    compute(
+                    compute::<P>(
                         &plan,
                         apack.get(),
                         bp.get(),
@@ -333,16 +361,17 @@ mod x86 {
         asm!("tilerelease", options(nostack, nomem));
     }
 
-    /// Rounds and packs the 16 rows of row tile `mt` into `[kb][16][32]`
+    /// Rounds and packs the 16 rows of row tile `mt` into `[kb][P][16][32]`
     /// at `tile`, 16 values at a time, with the rounding of
     /// [`crate::f32_to_bf16_bits`] (ties to even, NaN quieted; not the
-    /// hardware `vcvtne2ps2bf16`, which flushes denormals).
+    /// hardware `vcvtne2ps2bf16`, which flushes denormals); with `P > 1`
+    /// each next part is the rounded remainder, as [`super::split`].
     ///
     /// # Safety
     /// AVX-512F present; `x` holds `m * k` floats; `tile` has room for
-    /// `kblocks * 512` values, 32-byte aligned; packs k-blocks `kbs`.
+    /// `kblocks * 512 * P` values, 32-byte aligned; packs k-blocks `kbs`.
     #[target_feature(enable = "avx512f")]
-    unsafe fn pack_rows_avx512(
+    unsafe fn pack_rows_avx512<const P: usize>(
         x: *const f32,
         m: usize,
         k: usize,
@@ -365,6 +394,18 @@ mod x86 {
             let quiet = _mm512_or_si512(hi, _mm512_set1_epi32(0x0040));
             _mm512_cvtepi32_epi16(_mm512_mask_blend_epi32(nan, rounded, quiet))
         }
+        /// Stores the `P` parts of `v` at `dst`, `dst + 512`, ... (u16s).
+        #[inline(always)]
+        unsafe fn store_parts<const P: usize>(mut v: __m512, dst: *mut __m256i) {
+            for part in 0..P {
+                let r = round16(v);
+                _mm256_store_si256(dst.add(part * 32), r);
+                if part + 1 < P {
+                    let back = _mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(r));
+                    v = _mm512_sub_ps(v, _mm512_castsi512_ps(back));
+                }
+            }
+        }
         for r in 0..16 {
             let row = mt * 16 + r;
             if row + 1 < m && r < 15 {
@@ -374,17 +415,20 @@ mod x86 {
                 _mm_prefetch::<_MM_HINT_T0>(next.add(64));
             }
             for kb in kbs.clone() {
-                let dst = tile.add(kb * 512 + r * 32) as *mut __m256i;
+                // A part is 512 u16 = 32 __m256i further on.
+                let dst = tile.add(kb * 512 * P + r * 32) as *mut __m256i;
                 if row < m {
                     let src = x.add(row * k + kb * KB);
                     let left = k - kb * KB;
                     let lo = _mm512_maskz_loadu_ps(tail_mask(left), src);
                     let hi = _mm512_maskz_loadu_ps(tail_mask(left.saturating_sub(16)), src.add(16));
-                    _mm256_store_si256(dst, round16(lo));
-                    _mm256_store_si256(dst.add(1), round16(hi));
+                    store_parts::<P>(lo, dst);
+                    store_parts::<P>(hi, dst.add(1));
                 } else {
-                    _mm256_store_si256(dst, _mm256_setzero_si256());
-                    _mm256_store_si256(dst.add(1), _mm256_setzero_si256());
+                    for part in 0..P {
+                        _mm256_store_si256(dst.add(part * 32), _mm256_setzero_si256());
+                        _mm256_store_si256(dst.add(part * 32 + 1), _mm256_setzero_si256());
+                    }
                 }
             }
         }
@@ -402,7 +446,7 @@ mod x86 {
     /// prefetches (into L2) its share of the next panel-chunk of weights,
     /// so the stream runs at DRAM speed while the tiles compute.
     #[allow(clippy::too_many_arguments)]
-    unsafe fn compute(
+    unsafe fn compute<const P: usize>(
         plan: &Plan,
         apack: *const u16,
         bpack: *const u16,
@@ -420,38 +464,46 @@ mod x86 {
         // Lines of the next panel-chunk each tile call prefetches per
         // k-block, so that all calls of a block together cover its 32
         // lines per k-block.
-        let npf = div_ceil(BKB / 64, calls);
+        let kchunk = if P == 1 { KCH } else { KCH3 };
+        let npf = div_ceil(BKB * P / 64, calls);
         let bbase = bpack as *const u8;
-        let block = |jp: usize, kc0: usize| bbase.add((jp * kblocks + kc0) * BKB);
+        let block = |jp: usize, kc0: usize| bbase.add((jp * kblocks + kc0) * BKB * P);
         let gw = panels.len();
-        let nblocks = div_ceil(kblocks, KCH) * gw;
+        let nblocks = div_ceil(kblocks, kchunk) * gw;
         // Block `i` of the unit's order (chunk-major, then panel).
         let block_at =
-            |i: usize| (i < nblocks).then(|| block(panels.start + i % gw, (i / gw) * KCH));
+            |i: usize| (i < nblocks).then(|| block(panels.start + i % gw, (i / gw) * kchunk));
         let mut kc0 = 0;
         while kc0 < kblocks {
-            let kch = KCH.min(kblocks - kc0);
+            let kch = kchunk.min(kblocks - kc0);
             let first = kc0 == 0;
             let last = kc0 + kch == kblocks;
             for (gi, jp) in panels.clone().enumerate() {
                 let b = block(jp, kc0);
-                let next = block_at((kc0 / KCH) * gw + gi + PF_AHEAD);
+                let next = block_at((kc0 / kchunk) * gw + gi + PF_AHEAD);
                 let mut t = t0;
                 let mut call = 0;
                 while t < t1 {
                     let pair = (t - t0) / 2;
-                    let a0 = apack.add((t * kblocks + kc0) * 512);
+                    let a0 = apack.add((t * kblocks + kc0) * 512 * P);
                     let c = cbuf.add((pair * gw + gi) * 32 * NP);
                     let (pf, np) = match next {
                         Some(nb) => (nb.add(call * npf * kch * 64), npf),
                         None => (b, 0),
                     };
                     let two = t + 1 < t1;
-                    if two {
-                        let a1 = apack.add(((t + 1) * kblocks + kc0) * 512);
-                        tile_2x2(a0, a1, b as *const u16, c, kch, first, pf, np);
-                    } else {
-                        tile_1x2(a0, b as *const u16, c, kch, first, pf, np);
+                    let b = b as *const u16;
+                    match (two, P) {
+                        (true, 1) => {
+                            let a1 = apack.add(((t + 1) * kblocks + kc0) * 512);
+                            tile_2x2(a0, a1, b, c, kch, first, pf, np);
+                        }
+                        (false, 1) => tile_1x2(a0, b, c, kch, first, pf, np),
+                        (true, _) => {
+                            let a1 = apack.add(((t + 1) * kblocks + kc0) * 512 * P);
+                            tile3_2x2(a0, a1, b, c, kch, first, pf, np);
+                        }
+                        (false, _) => tile3_1x2(a0, b, c, kch, first, pf, np),
                     }
                     if last {
                         finish(c, bias, out, m, n, t * 16, jp * NP, epi);
@@ -634,5 +686,220 @@ mod x86 {
             n = inout(reg) kch => _,
             options(nostack),
         );
+    }
+
+    /// As [`tile_2x2`] on the three-part layout (`a*` tiles `[kb][3][16][32]`,
+    /// `b` `[kb][3][2 tiles]`): per k-block the six products of
+    /// [`forward`]'s `P = 3`, smallest first, in an order that reloads
+    /// only two of the four operand tiles between most of them (14 tile
+    /// loads per 24 products), each load placed right after the last
+    /// product that reads the tile it replaces and the next products
+    /// starting with the tile loaded first (the tiles are not renamed, so
+    /// a load waits for the readers of its tile).
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    unsafe fn tile3_2x2(
+        a0: *const u16,
+        a1: *const u16,
+        b: *const u16,
+        c: *mut f32,
+        kch: usize,
+        zero: bool,
+        pf: *const u8,
+        np: usize,
+    ) {
+        asm!(
+            "test {zero:e}, {zero:e}",
+            "jz 2f",
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            "jmp 3f",
+            "2:",
+            "tileloadd tmm0, [{c} + {cs}*1]",
+            "tileloadd tmm1, [{c} + {cs}*1 + 64]",
+            "tileloadd tmm2, [{c} + {cs}*1 + 2048]",
+            "tileloadd tmm3, [{c} + {cs}*1 + 2112]",
+            "3:",
+            // a3 b1 (the last products of the previous k-block read
+            // all four operand tiles: these loads wait for them)
+            "tileloadd tmm4, [{a0} + {s}*1 + 2048]",
+            "tileloadd tmm6, [{b} + {s}*1]",
+            "tileloadd tmm5, [{a1} + {s}*1 + 2048]",
+            "tileloadd tmm7, [{b} + {s}*1 + 1024]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tileloadd tmm4, [{a0} + {s}*1 + 1024]",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            "tileloadd tmm5, [{a1} + {s}*1 + 1024]",
+            // a2 b1
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tileloadd tmm6, [{b} + {s}*1 + 2048]",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            "tileloadd tmm7, [{b} + {s}*1 + 3072]",
+            "mov {t}, {np}",
+            "test {t}, {t}",
+            "jz 5f",
+            "4:",
+            "prefetcht1 [{pf}]",
+            "add {pf}, 64",
+            "dec {t}",
+            "jnz 4b",
+            "5:",
+            // a2 b2
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tileloadd tmm4, [{a0} + {s}*1]",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            "tileloadd tmm5, [{a1} + {s}*1]",
+            // a1 b2
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tileloadd tmm6, [{b} + {s}*1 + 4096]",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            "tileloadd tmm7, [{b} + {s}*1 + 5120]",
+            // a1 b3
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tileloadd tmm6, [{b} + {s}*1]",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            "tileloadd tmm7, [{b} + {s}*1 + 1024]",
+            // a1 b1
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            "add {a0}, 3072",
+            "add {a1}, 3072",
+            "add {b}, 6144",
+            "dec {n}",
+            "jnz 3b",
+            "tilestored [{c} + {cs}*1], tmm0",
+            "tilestored [{c} + {cs}*1 + 64], tmm1",
+            "tilestored [{c} + {cs}*1 + 2048], tmm2",
+            "tilestored [{c} + {cs}*1 + 2112], tmm3",
+            zero = in(reg) zero as u32,
+            c = in(reg) c,
+            cs = in(reg) CSTRIDE,
+            s = in(reg) 64usize,
+            np = in(reg) np,
+            t = out(reg) _,
+            pf = inout(reg) pf => _,
+            a0 = inout(reg) a0 => _,
+            a1 = inout(reg) a1 => _,
+            b = inout(reg) b => _,
+            n = inout(reg) kch => _,
+            options(nostack),
+        );
+    }
+
+    /// As [`tile3_2x2`] for a single row tile (16 x 32 f32 at `c`).
+    #[inline(always)]
+    unsafe fn tile3_1x2(
+        a0: *const u16,
+        b: *const u16,
+        c: *mut f32,
+        kch: usize,
+        zero: bool,
+        pf: *const u8,
+        np: usize,
+    ) {
+        asm!(
+            "test {zero:e}, {zero:e}",
+            "jz 2f",
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "jmp 3f",
+            "2:",
+            "tileloadd tmm0, [{c} + {cs}*1]",
+            "tileloadd tmm1, [{c} + {cs}*1 + 64]",
+            "3:",
+            "tileloadd tmm4, [{a0} + {s}*1 + 2048]",
+            "tileloadd tmm6, [{b} + {s}*1]",
+            "tileloadd tmm7, [{b} + {s}*1 + 1024]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tileloadd tmm5, [{a0} + {s}*1 + 1024]",
+            "tdpbf16ps tmm0, tmm5, tmm6",
+            "tdpbf16ps tmm1, tmm5, tmm7",
+            "mov {t}, {np}",
+            "test {t}, {t}",
+            "jz 5f",
+            "4:",
+            "prefetcht1 [{pf}]",
+            "add {pf}, 64",
+            "dec {t}",
+            "jnz 4b",
+            "5:",
+            "tileloadd tmm2, [{b} + {s}*1 + 2048]",
+            "tileloadd tmm3, [{b} + {s}*1 + 3072]",
+            "tdpbf16ps tmm0, tmm5, tmm2",
+            "tdpbf16ps tmm1, tmm5, tmm3",
+            "tileloadd tmm4, [{a0} + {s}*1]",
+            "tdpbf16ps tmm0, tmm4, tmm2",
+            "tdpbf16ps tmm1, tmm4, tmm3",
+            "tileloadd tmm2, [{b} + {s}*1 + 4096]",
+            "tileloadd tmm3, [{b} + {s}*1 + 5120]",
+            "tdpbf16ps tmm0, tmm4, tmm2",
+            "tdpbf16ps tmm1, tmm4, tmm3",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "add {a0}, 3072",
+            "add {b}, 6144",
+            "dec {n}",
+            "jnz 3b",
+            "tilestored [{c} + {cs}*1], tmm0",
+            "tilestored [{c} + {cs}*1 + 64], tmm1",
+            zero = in(reg) zero as u32,
+            c = in(reg) c,
+            cs = in(reg) CSTRIDE,
+            s = in(reg) 64usize,
+            np = in(reg) np,
+            t = out(reg) _,
+            pf = inout(reg) pf => _,
+            a0 = inout(reg) a0 => _,
+            b = inout(reg) b => _,
+            n = inout(reg) kch => _,
+            options(nostack),
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::split;
+    use crate::bf16::bf16_bits_to_f32;
+
+    /// The three parts add up to the f32 value exactly (in f64), over
+    /// every exponent the model's numbers can have and both signs.
+    #[test]
+    fn three_parts_sum_to_the_value() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        for i in 0..200_000u32 {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let mantissa = (state >> 41) as u32; // 23 bits
+            let exp = 127 - 60 + (i % 120); // 2^-60 .. 2^59
+            let sign = (i & 1) << 31;
+            let v = f32::from_bits(sign | (exp << 23) | mantissa);
+            let parts = split::<3>(v);
+            let sum: f64 = parts.iter().map(|&p| bf16_bits_to_f32(p) as f64).sum();
+            assert_eq!(sum, v as f64, "{v:e} split into {parts:?}");
+        }
+        // Two parts are not enough for a full f32 mantissa.
+        let v = f32::from_bits(0x3f80_5555); // a 15-bit remainder after the first part
+        let two: f64 = split::<2>(v)
+            .iter()
+            .map(|&p| bf16_bits_to_f32(p) as f64)
+            .sum();
+        assert_ne!(two, v as f64);
     }
 }

@@ -49,7 +49,7 @@ impl CpuFeatures {
                     Err("the CPU (or the OS) does not provide AVX-512F")
                 }
             }
-            Kernel::Bf16Amx => {
+            Kernel::Bf16Amx | Kernel::F32AmxSplit => {
                 // Packing and epilogues around the tiles use AVX-512F,
                 // which every AMX CPU has.
                 if !self.avx512f {
@@ -97,7 +97,12 @@ pub fn cpu_features() -> CpuFeatures {
 fn detect() -> CpuFeatures {
     let (avx512f, avx512_bf16, amx_bf16) = detect_isa();
     let amx_permitted = amx_bf16 && request_amx_permission();
-    let f32_kernel = if avx512f {
+    // Splitting f32 into bf16 parts makes AMX beat the FMA units even at
+    // six tile products per k (`cargo bench -p mgdt-kernels`: 1.66x at
+    // M = 4864, 1.14x at M = 152).
+    let f32_kernel = if amx_permitted && avx512f {
+        Kernel::F32AmxSplit
+    } else if avx512f {
         Kernel::F32Avx512
     } else {
         Kernel::F32Portable

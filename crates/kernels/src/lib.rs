@@ -16,8 +16,10 @@
 //! - [`cpu_features`]: what the CPU offers and which [`Kernel`] each
 //!   [`Precision`] uses; every choice is made at run time.
 //!
-//! Kernels: [`Precision::F32`] (exact mode) runs an AVX-512 kernel where the
-//! CPU has AVX-512F, else the portable `gemm` crate. [`Precision::Bf16`]
+//! Kernels: [`Precision::F32`] (exact mode) runs AMX on operands split
+//! into three bf16 parts ([`Kernel::F32AmxSplit`], f32 accuracy) where the
+//! CPU has AMX, else an AVX-512 kernel where it has AVX-512F, else the
+//! portable `gemm` crate. [`Precision::Bf16`]
 //! (fast mode: weights and activations rounded to bf16, f32 accumulation)
 //! runs AMX `tdpbf16ps` where the CPU has AMX (and AVX-512F) and Linux
 //! grants the tile state, else computes in f32 on the bf16-rounded numbers (AVX-512 or
@@ -83,6 +85,14 @@ pub enum Kernel {
     F32Avx512,
     /// f32, the `gemm` crate (AVX2/FMA, NEON or scalar, chosen by `gemm`).
     F32Portable,
+    /// f32 on AMX: every weight and activation split into three bf16 parts
+    /// whose sum is the f32 value, and the six tile products that carry
+    /// its 24 significant bits (`a1 b1, a2 b1, a1 b2, a3 b1, a2 b2, a1 b3`)
+    /// accumulated in f32. The products left out are below 2^-25 of each
+    /// `a b`, under f32's own rounding, so this is an exact-mode kernel;
+    /// it does six times the tile work of [`Kernel::Bf16Amx`] and reads
+    /// 6 bytes per weight.
+    F32AmxSplit,
     /// bf16 weights in AMX tile layout, `tdpbf16ps` (packing and epilogues
     /// use AVX-512F, which every AMX CPU has).
     Bf16Amx,
@@ -95,9 +105,10 @@ pub enum Kernel {
 
 impl Kernel {
     /// Every kernel, in order of preference within each precision.
-    pub const ALL: [Kernel; 5] = [
+    pub const ALL: [Kernel; 6] = [
         Kernel::F32Avx512,
         Kernel::F32Portable,
+        Kernel::F32AmxSplit,
         Kernel::Bf16Amx,
         Kernel::Bf16Avx512,
         Kernel::Bf16Portable,
@@ -106,7 +117,7 @@ impl Kernel {
     /// The precision this kernel computes in.
     pub fn precision(self) -> Precision {
         match self {
-            Kernel::F32Avx512 | Kernel::F32Portable => Precision::F32,
+            Kernel::F32Avx512 | Kernel::F32Portable | Kernel::F32AmxSplit => Precision::F32,
             Kernel::Bf16Amx | Kernel::Bf16Avx512 | Kernel::Bf16Portable => Precision::Bf16,
         }
     }
@@ -116,6 +127,7 @@ impl Kernel {
         match self {
             Kernel::F32Avx512 => "f32-avx512",
             Kernel::F32Portable => "f32-portable",
+            Kernel::F32AmxSplit => "f32-amx-split",
             Kernel::Bf16Amx => "bf16-amx",
             Kernel::Bf16Avx512 => "bf16-avx512",
             Kernel::Bf16Portable => "bf16-portable",
@@ -174,7 +186,8 @@ enum Weights {
     Avx512(AVec<f32>),
     /// `[k, n]` row-major f32 (rounded for `Bf16Portable`).
     RowMajor(Vec<f32>),
-    /// AMX B-tile layout, bf16 bits.
+    /// AMX B-tile layout, bf16 bits (three parts per weight for
+    /// `F32AmxSplit`).
     Amx(AVec<u16>),
 }
 
@@ -268,7 +281,8 @@ impl PackedLinear {
             Kernel::Bf16Portable => {
                 Weights::RowMajor(w.iter().map(|&v| round_to_bf16(v)).collect())
             }
-            Kernel::Bf16Amx => Weights::Amx(amx::pack_weights(w, k, n)),
+            Kernel::Bf16Amx => Weights::Amx(amx::pack_weights::<1>(w, k, n)),
+            Kernel::F32AmxSplit => Weights::Amx(amx::pack_weights::<3>(w, k, n)),
         };
         PackedLinear {
             k,
@@ -369,7 +383,11 @@ impl PackedLinear {
                 avx512::forward(p, &self.bias, k, n, x, m, out, pool, round, epi)
             }
             #[cfg(target_arch = "x86_64")]
-            (Weights::Amx(p), _) => amx::forward(p, &self.bias, k, n, x, m, out, pool, epi),
+            (Weights::Amx(p), Kernel::F32AmxSplit) => {
+                amx::forward::<3>(p, &self.bias, k, n, x, m, out, pool, epi)
+            }
+            #[cfg(target_arch = "x86_64")]
+            (Weights::Amx(p), _) => amx::forward::<1>(p, &self.bias, k, n, x, m, out, pool, epi),
             (Weights::RowMajor(w), kernel) => {
                 let round = kernel == Kernel::Bf16Portable;
                 portable::forward(w, &self.bias[..n], k, n, x, m, out, pool, round, epi)

@@ -207,6 +207,50 @@ fn bf16_avx512_matches_f64_reference_of_rounded_data() {
 }
 
 #[test]
+fn f32_amx_split_matches_f64_reference() {
+    if !check_kernel(Kernel::F32AmxSplit) {
+        eprintln!(
+            "SKIPPED f32 AMX split test: this CPU/OS has no usable AMX ({})",
+            cpu_features()
+        );
+    }
+}
+
+/// The AMX split kernel is held to f32's own accuracy, not just to the
+/// f32 bound: per case its error against f64 is at most twice that of the
+/// f32 `gemm` crate's (FMA, one rounding per product) plus 2^-24 of the
+/// scale. One bf16 part per operand instead of three gives ~1e-3.
+#[test]
+fn f32_amx_split_is_as_accurate_as_f32_fma() {
+    let pool = pool(2);
+    for case in cases() {
+        let Ok(split) = layer(case, Kernel::F32AmxSplit) else {
+            eprintln!("SKIPPED f32 AMX split: not available here");
+            return;
+        };
+        let fma = layer(case, Kernel::F32Portable).expect("portable runs everywhere");
+        let run = |l: &PackedLinear| {
+            let mut out = vec![0.0f32; case.m * case.n];
+            l.forward(&case.x, case.m, &mut out, &pool);
+            max_rel_err(&out, &case.exact)
+        };
+        let (e_split, e_fma) = (run(&split), run(&fma));
+        println!(
+            "m={} k={} n={}: split {e_split:.2e}, f32 fma {e_fma:.2e} (x scale)",
+            case.m, case.k, case.n
+        );
+        let bound = 2.0 * e_fma + 2f64.powi(-24);
+        assert!(
+            e_split <= bound,
+            "m={} k={} n={}: split error {e_split:.3e} > {bound:.3e} (f32 FMA: {e_fma:.3e})",
+            case.m,
+            case.k,
+            case.n
+        );
+    }
+}
+
+#[test]
 fn bf16_amx_matches_f64_reference_of_rounded_data() {
     if !check_kernel(Kernel::Bf16Amx) {
         eprintln!(
@@ -220,7 +264,9 @@ fn bf16_amx_matches_f64_reference_of_rounded_data() {
 fn default_kernels_are_the_best_available() {
     let f = cpu_features();
     println!("{f}");
-    let expect_f32 = if f.avx512f {
+    let expect_f32 = if f.amx_bf16 && f.amx_permitted && f.avx512f {
+        Kernel::F32AmxSplit
+    } else if f.avx512f {
         Kernel::F32Avx512
     } else {
         Kernel::F32Portable

@@ -105,11 +105,29 @@ pub(crate) fn split<const P: usize>(v: f32) -> [u16; P] {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use x86::forward;
+pub(crate) use x86::{forward, pack_input};
+
+/// A matmul's input: f32 rows, or A tiles already packed.
+pub(crate) enum Input<'a> {
+    Rows(&'a [f32]),
+    Tiles(&'a [u16]),
+}
+
+/// A matmul's output: f32 rows, or the A tiles of the next layer's input.
+pub(crate) enum Output<'a> {
+    Rows(&'a mut [f32]),
+    Tiles(&'a mut [u16]),
+}
+
+/// u16 values of the `P`-part A tiles of an `m x k` input: row tiles of 16
+/// and k-blocks of 32, both zero padded.
+pub(crate) fn tile_values<const P: usize>(m: usize, k: usize) -> usize {
+    m.div_ceil(16) * k.div_ceil(KB) * 512 * P
+}
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{KB, NP};
+    use super::{tile_values, Input, Output, KB, NP};
     use crate::pool::wait_until;
     use crate::scratch::AVec;
     use crate::util::{div_ceil, SendPtr};
@@ -252,26 +270,38 @@ mod x86 {
     ///
     /// Only called when [`crate::cpu_features`] found AMX and the OS granted
     /// tile permission.
+    ///
+    /// `input` is `m x k` f32 rows (packed here) or tiles already packed
+    /// ([`pack_input`]); `output` is `m x n` f32 rows or the tiles of the
+    /// next layer's input ([`Output::Tiles`]).
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward<const P: usize>(
         packed: &AVec<u16>,
         bias: &[f32],
         k: usize,
         n: usize,
-        x: &[f32],
+        input: Input<'_>,
         m: usize,
-        out: &mut [f32],
+        output: Output<'_>,
         pool: &Pool,
         epi: Epilogue,
     ) {
         let plan = Plan::new(m, n, k, pool.threads());
         let (kblocks, mtiles) = (plan.kblocks, plan.mtiles);
         let mut scratch = pool.lock_scratch();
-        let apack = SendPtr::new(scratch.a.ensure(mtiles * kblocks * 1024 * P) as *mut u16);
+        let (apack, xs) = match input {
+            Input::Rows(x) => (
+                SendPtr::new(scratch.a.ensure(tile_values::<P>(m, k) * 2) as *mut u16),
+                Some(SendPtr::from_const(x.as_ptr())),
+            ),
+            Input::Tiles(t) => (SendPtr::from_const(t.as_ptr()), None),
+        };
         let cslot = plan.cslot();
         let cbuf = SendPtr::new(scratch.c.ensure(pool.threads() * cslot * 4) as *mut f32);
-        let xs = SendPtr::from_const(x.as_ptr());
-        let outp = SendPtr::new(out.as_mut_ptr());
+        let sink = match output {
+            Output::Rows(out) => Sink::Rows(SendPtr::new(out.as_mut_ptr())),
+            Output::Tiles(t) => Sink::Tiles(SendPtr::new(t.as_mut_ptr())),
+        };
         let bp = SendPtr::from_const(packed.as_ptr());
         let biasp = SendPtr::from_const(bias.as_ptr());
         let next_pack = AtomicUsize::new(0);
@@ -282,9 +312,10 @@ mod x86 {
         // Packing parts: a row tile x PACK_KB k-blocks, so that even 3 row
         // tiles (M = 36) split evenly between the threads.
         let kparts = div_ceil(kblocks, PACK_KB);
-        let parts = mtiles * kparts;
+        let parts = if xs.is_some() { mtiles * kparts } else { 0 };
         pool.run_job(&|| {
-            loop {
+            // Rows are packed first; pre-packed tiles skip this.
+            while let Some(xs) = xs {
                 let part = next_pack.fetch_add(1, Ordering::Relaxed);
                 if part >= parts {
                     break;
@@ -329,7 +360,7 @@ mod x86 {
                         apack.get(),
                         bp.get(),
                         biasp.get(),
-                        outp.get(),
+                        sink,
                         c,
                         prs,
                         pans,
@@ -342,6 +373,143 @@ mod x86 {
                 unsafe { release_tiles() };
             }
         });
+    }
+
+    /// Where [`compute`] writes finished blocks.
+    #[derive(Clone, Copy)]
+    enum Sink {
+        /// `m x n` f32 rows.
+        Rows(SendPtr<f32>),
+        /// The A tiles (`P` parts) of a next layer whose input width is `n`.
+        Tiles(SendPtr<u16>),
+    }
+
+    /// Packs `x` (`m x k` f32 rows) into `P`-part A tiles at `dst`
+    /// ([`super::tile_values`] values), as [`forward`] does before its
+    /// tiles run.
+    pub(crate) fn pack_input<const P: usize>(
+        x: &[f32],
+        m: usize,
+        k: usize,
+        dst: &mut [u16],
+        pool: &Pool,
+    ) {
+        let (kblocks, mtiles) = (div_ceil(k, KB), div_ceil(m, 16));
+        assert!(x.len() >= m * k && dst.len() >= super::tile_values::<P>(m, k));
+        let kparts = div_ceil(kblocks, PACK_KB);
+        let parts = mtiles * kparts;
+        let next = AtomicUsize::new(0);
+        let xs = SendPtr::from_const(x.as_ptr());
+        let dp = SendPtr::new(dst.as_mut_ptr());
+        pool.run_job(&|| loop {
+            let part = next.fetch_add(1, Ordering::Relaxed);
+            if part >= parts {
+                break;
+            }
+            let (mt, kp) = (part / kparts, part % kparts);
+            let kbs = kp * PACK_KB..((kp + 1) * PACK_KB).min(kblocks);
+            // SAFETY: as in `forward`'s packing: disjoint parts, sizes
+            // checked above, AVX-512F present where AMX is.
+            unsafe {
+                pack_rows_avx512::<P>(
+                    xs.get(),
+                    m,
+                    k,
+                    mt,
+                    kbs,
+                    dp.get().add(mt * kblocks * 512 * P),
+                )
+            };
+        });
+    }
+
+    /// As [`finish`], but rounds `epi(c + bias)` into the `P`-part A tiles
+    /// of a next layer whose input is this layer's `n` columns: the block of
+    /// panel `jp` is that input's k-block `jp`. Rows from `m` up to the end
+    /// of the last row tile and columns from `n` to the end of the k-block
+    /// are written as zeros, as [`pack_rows_avx512`] pads them.
+    ///
+    /// # Safety
+    /// AVX-512F present; `tiles` holds [`super::tile_values`]`(m, n)`
+    /// values; `bias` has 32 values from `jp * 32`.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn finish_tiles<const P: usize>(
+        c: *const f32,
+        bias: *const f32,
+        tiles: *mut u16,
+        m: usize,
+        n: usize,
+        mtiles: usize,
+        row0: usize,
+        jp: usize,
+        epi: Epilogue,
+    ) {
+        use crate::activation::x86::{gelu16, tail_mask};
+        use std::arch::x86_64::*;
+        let col0 = jp * NP;
+        let kblocks = div_ceil(n, KB);
+        let cols = NP.min(n - col0);
+        let (m0, m1) = (tail_mask(cols), tail_mask(cols.saturating_sub(16)));
+        let b0 = _mm512_loadu_ps(bias.add(col0));
+        let b1 = _mm512_loadu_ps(bias.add(col0 + 16));
+        let end = (row0 + 32).min(mtiles * 16);
+        for row in row0..end {
+            let (rt, rr) = (row / 16, row % 16);
+            let dst = tiles.add((rt * kblocks + jp) * 512 * P + rr * 32) as *mut __m256i;
+            if row >= m {
+                for part in 0..P {
+                    _mm256_store_si256(dst.add(part * 32), _mm256_setzero_si256());
+                    _mm256_store_si256(dst.add(part * 32 + 1), _mm256_setzero_si256());
+                }
+                continue;
+            }
+            let acc = c.add((row - row0) * NP);
+            for (h, b, mk) in [(0, b0, m0), (1, b1, m1)] {
+                let s = _mm512_add_ps(_mm512_load_ps(acc.add(h * 16)), b);
+                let v = match epi {
+                    Epilogue::Store => s,
+                    Epilogue::Gelu => gelu16(s),
+                    Epilogue::AddTo => unreachable!("tile outputs have no f32 residual"),
+                };
+                store_parts::<P>(_mm512_maskz_mov_ps(mk, v), dst.add(h));
+            }
+        }
+    }
+
+    /// 16 floats rounded to bf16 bits, ties to even, NaN quieted (the
+    /// rounding of [`crate::f32_to_bf16_bits`]).
+    #[inline(always)]
+    unsafe fn round16(v: std::arch::x86_64::__m512) -> std::arch::x86_64::__m256i {
+        use std::arch::x86_64::*;
+        let bits = _mm512_castps_si512(v);
+        let hi = _mm512_srli_epi32::<16>(bits);
+        let lsb = _mm512_and_si512(hi, _mm512_set1_epi32(1));
+        let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(
+            _mm512_add_epi32(bits, _mm512_set1_epi32(0x7fff)),
+            lsb,
+        ));
+        let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(v, v);
+        let quiet = _mm512_or_si512(hi, _mm512_set1_epi32(0x0040));
+        _mm512_cvtepi32_epi16(_mm512_mask_blend_epi32(nan, rounded, quiet))
+    }
+
+    /// Stores the `P` parts of `v` ([`super::split`]) at `dst`, `dst + 512`,
+    /// ... (u16s).
+    #[inline(always)]
+    unsafe fn store_parts<const P: usize>(
+        mut v: std::arch::x86_64::__m512,
+        dst: *mut std::arch::x86_64::__m256i,
+    ) {
+        use std::arch::x86_64::*;
+        for part in 0..P {
+            let r = round16(v);
+            _mm256_store_si256(dst.add(part * 32), r);
+            if part + 1 < P {
+                let back = _mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(r));
+                v = _mm512_sub_ps(v, _mm512_castsi512_ps(back));
+            }
+        }
     }
 
     /// Loads the tile configuration (all 8 tiles 16 x 64 B) on this thread.
@@ -381,31 +549,6 @@ mod x86 {
     ) {
         use crate::activation::x86::tail_mask;
         use std::arch::x86_64::*;
-        #[inline(always)]
-        unsafe fn round16(v: __m512) -> __m256i {
-            let bits = _mm512_castps_si512(v);
-            let hi = _mm512_srli_epi32::<16>(bits);
-            let lsb = _mm512_and_si512(hi, _mm512_set1_epi32(1));
-            let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(
-                _mm512_add_epi32(bits, _mm512_set1_epi32(0x7fff)),
-                lsb,
-            ));
-            let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(v, v);
-            let quiet = _mm512_or_si512(hi, _mm512_set1_epi32(0x0040));
-            _mm512_cvtepi32_epi16(_mm512_mask_blend_epi32(nan, rounded, quiet))
-        }
-        /// Stores the `P` parts of `v` at `dst`, `dst + 512`, ... (u16s).
-        #[inline(always)]
-        unsafe fn store_parts<const P: usize>(mut v: __m512, dst: *mut __m256i) {
-            for part in 0..P {
-                let r = round16(v);
-                _mm256_store_si256(dst.add(part * 32), r);
-                if part + 1 < P {
-                    let back = _mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(r));
-                    v = _mm512_sub_ps(v, _mm512_castsi512_ps(back));
-                }
-            }
-        }
         for r in 0..16 {
             let row = mt * 16 + r;
             if row + 1 < m && r < 15 {
@@ -451,7 +594,7 @@ mod x86 {
         apack: *const u16,
         bpack: *const u16,
         bias: *const f32,
-        out: *mut f32,
+        sink: Sink,
         cbuf: *mut f32,
         pairs: std::ops::Range<usize>,
         panels: std::ops::Range<usize>,
@@ -506,7 +649,14 @@ mod x86 {
                         (false, _) => tile3_1x2(a0, b, c, kch, first, pf, np),
                     }
                     if last {
-                        finish(c, bias, out, m, n, t * 16, jp * NP, epi);
+                        match sink {
+                            Sink::Rows(out) => {
+                                finish(c, bias, out.get(), m, n, t * 16, jp * NP, epi)
+                            }
+                            Sink::Tiles(dst) => {
+                                finish_tiles::<P>(c, bias, dst.get(), m, n, mtiles, t * 16, jp, epi)
+                            }
+                        }
                     }
                     t += if two { 2 } else { 1 };
                     call += 1;

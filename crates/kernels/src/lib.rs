@@ -56,6 +56,7 @@ pub use bf16::{bf16_bits_to_f32, f32_to_bf16_bits, round_to_bf16};
 pub use cpu::{cpu_features, CpuFeatures};
 pub use pool::Pool;
 
+use amx::{Input, Output};
 use scratch::AVec;
 
 /// The number format of a layer's weights and products.
@@ -383,11 +384,7 @@ impl PackedLinear {
                 avx512::forward(p, &self.bias, k, n, x, m, out, pool, round, epi)
             }
             #[cfg(target_arch = "x86_64")]
-            (Weights::Amx(p), Kernel::F32AmxSplit) => {
-                amx::forward::<3>(p, &self.bias, k, n, x, m, out, pool, epi)
-            }
-            #[cfg(target_arch = "x86_64")]
-            (Weights::Amx(p), _) => amx::forward::<1>(p, &self.bias, k, n, x, m, out, pool, epi),
+            (Weights::Amx(_), _) => self.amx(Input::Rows(x), m, Output::Rows(out), pool, epi),
             (Weights::RowMajor(w), kernel) => {
                 let round = kernel == Kernel::Bf16Portable;
                 portable::forward(w, &self.bias[..n], k, n, x, m, out, pool, round, epi)
@@ -395,5 +392,226 @@ impl PackedLinear {
             #[cfg(not(target_arch = "x86_64"))]
             _ => unreachable!("x86 kernels are never selected on this architecture"),
         }
+    }
+}
+
+impl PackedLinear {
+    /// The AMX kernels' driver for this layer's part count.
+    #[cfg(target_arch = "x86_64")]
+    fn amx(&self, input: Input<'_>, m: usize, output: Output<'_>, pool: &Pool, epi: Epilogue) {
+        let Weights::Amx(p) = &self.weights else {
+            unreachable!("only AMX layers have tiles")
+        };
+        let (k, n) = (self.k, self.n);
+        match self.kernel {
+            Kernel::F32AmxSplit => {
+                amx::forward::<3>(p, &self.bias, k, n, input, m, output, pool, epi)
+            }
+            _ => amx::forward::<1>(p, &self.bias, k, n, input, m, output, pool, epi),
+        }
+    }
+
+    /// bf16 parts per value of this layer's packed input (0: f32 rows).
+    fn input_parts(&self) -> usize {
+        match self.kernel {
+            Kernel::Bf16Amx => 1,
+            Kernel::F32AmxSplit => 3,
+            _ => 0,
+        }
+    }
+
+    /// Lays out `x` (`m x k` row-major) as this layer's input once, so
+    /// several layers of the same kernel that read the same rows (the
+    /// model's query and key-value matmuls) pack them once.
+    ///
+    /// # Panics
+    /// If `x.len() != m * k`, or when called from inside a job of `pool`.
+    pub fn stage(&self, x: &[f32], m: usize, out: &mut Staged, pool: &Pool) {
+        let k = self.k;
+        assert_eq!(
+            x.len(),
+            m * k,
+            "PackedLinear::stage input: expected m*k = {m}*{k} = {} values, got {}",
+            m * k,
+            x.len()
+        );
+        out.set(m, k, self.input_parts());
+        match out.parts {
+            0 => out.rows[..m * k].copy_from_slice(x),
+            #[cfg(target_arch = "x86_64")]
+            1 => amx::pack_input::<1>(x, m, k, out.tiles_mut(), pool),
+            #[cfg(target_arch = "x86_64")]
+            3 => amx::pack_input::<3>(x, m, k, out.tiles_mut(), pool),
+            p => unreachable!("no kernel packs {p} parts"),
+        }
+    }
+
+    /// `epi(x @ w + b)` stored as the input of `next` (whose `k` must be
+    /// this layer's `n`), so `next` skips packing it: where both layers
+    /// run the same AMX kernel the finished blocks are rounded straight
+    /// into `next`'s tiles (no f32 copy of the output is ever written).
+    /// The numbers `next` then sees are exactly those of
+    /// [`PackedLinear::forward_with`] followed by [`PackedLinear::stage`].
+    ///
+    /// # Panics
+    /// If `x.len() != m * k`, `next.k() != self.n()`, `epi` is
+    /// [`Epilogue::AddTo`] (a staged output has no residual to add to), or
+    /// when called from inside a job of `pool`.
+    pub fn forward_staged(
+        &self,
+        x: &[f32],
+        m: usize,
+        next: &PackedLinear,
+        out: &mut Staged,
+        pool: &Pool,
+        epi: Epilogue,
+    ) {
+        let (k, n) = (self.k, self.n);
+        assert_eq!(
+            x.len(),
+            m * k,
+            "PackedLinear::forward_staged input: expected m*k = {m}*{k} = {} values, got {}",
+            m * k,
+            x.len()
+        );
+        assert_eq!(
+            next.k, n,
+            "PackedLinear::forward_staged: the next layer reads {} values per row, this one writes {n}",
+            next.k
+        );
+        assert_ne!(
+            epi,
+            Epilogue::AddTo,
+            "PackedLinear::forward_staged cannot add to a residual"
+        );
+        let parts = next.input_parts();
+        if m > 0 && parts > 0 && parts == self.input_parts() {
+            out.set(m, n, parts);
+            #[cfg(target_arch = "x86_64")]
+            self.amx(Input::Rows(x), m, Output::Tiles(out.tiles_mut()), pool, epi);
+            return;
+        }
+        let mut rows = std::mem::take(&mut out.scratch);
+        rows.resize(m * n, 0.0);
+        self.forward_with(x, m, &mut rows, pool, epi);
+        next.stage(&rows, m, out, pool);
+        out.scratch = rows;
+    }
+
+    /// As [`PackedLinear::forward_with`] on an input staged for this layer
+    /// ([`PackedLinear::stage`], [`PackedLinear::forward_staged`]).
+    ///
+    /// # Panics
+    /// If `x` was staged for another kernel or width, `out.len() != m * n`,
+    /// or when called from inside a job of `pool`.
+    pub fn forward_from_staged(&self, x: &Staged, out: &mut [f32], pool: &Pool, epi: Epilogue) {
+        let (m, k, n) = (x.m, self.k, self.n);
+        assert!(
+            x.k == k && x.parts == self.input_parts(),
+            "PackedLinear::forward_from_staged: input staged as {} values x {} part(s), this layer reads {k} x {}",
+            x.k,
+            x.parts,
+            self.input_parts()
+        );
+        assert_eq!(
+            out.len(),
+            m * n,
+            "PackedLinear::forward_from_staged output: expected m*n = {m}*{n} = {} values, got {}",
+            m * n,
+            out.len()
+        );
+        if m == 0 {
+            return;
+        }
+        match x.parts {
+            0 => self.forward_with(&x.rows[..m * k], m, out, pool, epi),
+            #[cfg(target_arch = "x86_64")]
+            _ => self.amx(Input::Tiles(x.tiles()), m, Output::Rows(out), pool, epi),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => unreachable!("x86 kernels are never selected on this architecture"),
+        }
+    }
+}
+
+/// A matmul input laid out once for the kernel that reads it
+/// ([`PackedLinear::stage`], [`PackedLinear::forward_staged`],
+/// [`PackedLinear::forward_from_staged`]): f32 rows for the FMA kernels,
+/// bf16 AMX tiles for the AMX ones. Its buffers only grow, so a reused
+/// `Staged` allocates nothing in the steady state.
+///
+/// ```
+/// use mgdt_kernels::{Epilogue, PackedLinear, Pool, Precision, Staged};
+/// let up = PackedLinear::new(&[1.0, -1.0], None, 1, 2, Precision::Bf16);
+/// let down = PackedLinear::new(&[2.0, 3.0], None, 2, 1, Precision::Bf16);
+/// let pool = Pool::new(1)?;
+/// let mut hidden = Staged::default();
+/// up.forward_staged(&[1.5], 1, &down, &mut hidden, &pool, Epilogue::Store);
+/// let mut out = [0.0f32];
+/// down.forward_from_staged(&hidden, &mut out, &pool, Epilogue::Store);
+/// assert_eq!(out, [1.5 * 2.0 - 1.5 * 3.0]);
+/// # Ok::<(), mgdt_kernels::KernelError>(())
+/// ```
+#[derive(Default)]
+pub struct Staged {
+    m: usize,
+    k: usize,
+    /// bf16 parts per value in `tiles`; 0: the values are f32 `rows`.
+    parts: usize,
+    rows: Vec<f32>,
+    tiles: Option<AVec<u16>>,
+    /// f32 output of a layer whose kernel cannot write tiles directly.
+    scratch: Vec<f32>,
+}
+
+impl fmt::Debug for Staged {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Staged")
+            .field("m", &self.m)
+            .field("k", &self.k)
+            .field("parts", &self.parts)
+            .finish()
+    }
+}
+
+impl Staged {
+    /// Rows staged.
+    pub fn rows(&self) -> usize {
+        self.m
+    }
+
+    /// Values per row.
+    pub fn width(&self) -> usize {
+        self.k
+    }
+
+    fn set(&mut self, m: usize, k: usize, parts: usize) {
+        (self.m, self.k, self.parts) = (m, k, parts);
+        if parts == 0 {
+            if self.rows.len() < m * k {
+                self.rows.resize(m * k, 0.0);
+            }
+        } else {
+            #[cfg(target_arch = "x86_64")]
+            {
+                let need = match parts {
+                    1 => amx::tile_values::<1>(m, k),
+                    _ => amx::tile_values::<3>(m, k),
+                };
+                if self.tiles.as_ref().is_none_or(|t| t.len() < need) {
+                    self.tiles = Some(AVec::zeroed(need.next_power_of_two()));
+                }
+            }
+        }
+    }
+
+    fn tiles(&self) -> &[u16] {
+        self.tiles.as_ref().map(|t| t.as_slice()).unwrap_or(&[])
+    }
+
+    fn tiles_mut(&mut self) -> &mut [u16] {
+        self.tiles
+            .as_mut()
+            .map(|t| t.as_mut_slice())
+            .unwrap_or(&mut [])
     }
 }

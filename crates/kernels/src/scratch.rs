@@ -88,6 +88,11 @@ impl<T: Copy> AVec<T> {
         })
     }
 
+    pub(crate) fn as_slice(&self) -> &[T] {
+        // SAFETY: `ptr` holds `len` initialised values (zeroed at creation).
+        unsafe { std::slice::from_raw_parts(self.ptr.as_ptr(), self.len) }
+    }
+
     pub(crate) fn as_mut_slice(&mut self) -> &mut [T] {
         // SAFETY: as above, and we hold &mut self.
         unsafe { std::slice::from_raw_parts_mut(self.ptr.as_ptr(), self.len) }

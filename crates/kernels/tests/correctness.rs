@@ -551,3 +551,75 @@ fn gelu_inplace_matches_f64_formula() {
         );
     }
 }
+
+/// A layer's output staged as the next layer's input
+/// (`forward_staged` -> `forward_from_staged`, and `stage`) gives the next
+/// layer bit for bit the numbers of the plain f32 path, for every kernel:
+/// odd row counts (padding rows of a tile), widths that are not multiples
+/// of 32 (padding columns of a k-block), several row blocks.
+#[test]
+fn staged_inputs_equal_the_f32_path() {
+    let pool = pool(2);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut staged = mgdt_kernels::Staged::default();
+    for kernel in Kernel::ALL {
+        for &(m, k, n, n2) in &[
+            (1, 64, 70, 40),
+            (37, 96, 128, 33),
+            (613, 64, 100, 64),
+            (152, 128, 512, 96),
+        ] {
+            let w1: Vec<f32> = (0..k * n).map(|_| rng.random_range(-0.3f32..0.3)).collect();
+            let b1: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let w2: Vec<f32> = (0..n * n2)
+                .map(|_| rng.random_range(-0.3f32..0.3))
+                .collect();
+            let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let (Ok(up), Ok(down)) = (
+                PackedLinear::with_kernel(&w1, Some(&b1), k, n, kernel),
+                PackedLinear::with_kernel(&w2, None, n, n2, kernel),
+            ) else {
+                eprintln!("SKIPPED {kernel}: not available here");
+                break;
+            };
+            for epi in [Epilogue::Store, Epilogue::Gelu] {
+                let mut hidden = vec![0.0f32; m * n];
+                up.forward_with(&x, m, &mut hidden, &pool, epi);
+                let mut want = vec![0.0f32; m * n2];
+                down.forward(&hidden, m, &mut want, &pool);
+
+                up.forward_staged(&x, m, &down, &mut staged, &pool, epi);
+                assert_eq!((staged.rows(), staged.width()), (m, n));
+                let mut got = vec![f32::NAN; m * n2];
+                down.forward_from_staged(&staged, &mut got, &pool, Epilogue::Store);
+                let same = want
+                    .iter()
+                    .zip(&got)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(
+                    same,
+                    "{kernel} m={m} k={k} n={n} {epi:?}: staged output differs"
+                );
+
+                down.stage(&hidden, m, &mut staged, &pool);
+                let mut again = vec![f32::NAN; m * n2];
+                down.forward_from_staged(&staged, &mut again, &pool, Epilogue::Store);
+                let same = want
+                    .iter()
+                    .zip(&again)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{kernel} m={m} n={n}: stage() input differs");
+            }
+        }
+    }
+}
+
+#[test]
+#[should_panic(expected = "the next layer reads 8 values per row, this one writes 4")]
+fn staging_for_a_layer_of_another_width_panics() {
+    let pool = pool(1);
+    let up = PackedLinear::new(&[0.0; 8], None, 2, 4, Precision::Bf16);
+    let down = PackedLinear::new(&[0.0; 16], None, 8, 2, Precision::Bf16);
+    let mut staged = mgdt_kernels::Staged::default();
+    up.forward_staged(&[1.0, 2.0], 1, &down, &mut staged, &pool, Epilogue::Store);
+}

@@ -156,6 +156,11 @@ impl Linear {
         Ok(())
     }
 
+    /// The packed layer, where the backend packed it.
+    pub(crate) fn packed(&self) -> Option<&PackedLinear> {
+        self.packed.as_ref().map(|p| &*p.linear)
+    }
+
     /// The packed kernel's output as a plain vector, with its shape.
     fn forward_packed(&self, x: &Tensor, p: &Packed) -> Result<(Vec<usize>, Vec<f32>)> {
         let mut dims = x.dims().to_vec();

@@ -15,7 +15,8 @@ use crate::error::{Error, Result};
 use crate::model::{attention_allowed, grow, MultiGameDecisionTransformer, RowLayout};
 use crate::ops::{self, HeadJob, KeyRows, Rows, SegmentMask};
 use crate::policy::{offsets, Segment, SegmentOutput};
-use mgdt_kernels::Epilogue::{AddTo, Gelu};
+use mgdt_kernels::Epilogue::{AddTo, Gelu, Store};
+use mgdt_kernels::Staged;
 
 /// Buffers reused between calls (sizes only grow).
 #[derive(Debug, Default)]
@@ -30,8 +31,12 @@ pub(crate) struct Workspace {
     kv: Vec<f32>,
     /// Attention output `[rows, attn]`.
     attn: Vec<f32>,
-    /// MLP hidden layer `[rows, 4d]`.
-    hidden: Vec<f32>,
+    /// MLP hidden layer `[rows, 4d]`, laid out as the down projection's
+    /// input (bf16 tiles on AMX: the up projection writes no f32 copy).
+    hidden: Staged,
+    /// The first LayerNorm's output laid out once for the query and
+    /// key-value matmuls (same kernel, same input).
+    x_staged: Staged,
     /// Patches and their projections (embedding).
     patches: (Vec<f32>, Vec<f32>),
     /// The read rows of the last block: residual, LayerNorm output.
@@ -109,7 +114,6 @@ impl MultiGameDecisionTransformer {
         grow(&mut ws.q, m * a);
         grow(&mut ws.kv, m * 2 * a);
         grow(&mut ws.attn, m * a);
-        grow(&mut ws.hidden, m * c.mlp_size());
         grow(&mut ws.h_out, r * d);
         grow(&mut ws.x_out, r * d);
         for (s, seg) in segs.iter().enumerate() {
@@ -172,7 +176,8 @@ impl MultiGameDecisionTransformer {
                 &ln_1.offset_v,
                 &mut ws.x[..m * d],
             );
-            kv_layer.forward(&ws.x[..m * d], m, &mut ws.kv[..m * 2 * a], &pool);
+            kv_layer.stage(&ws.x[..m * d], m, &mut ws.x_staged, &pool);
+            kv_layer.forward_from_staged(&ws.x_staged, &mut ws.kv[..m * 2 * a], &pool, Store);
             for (s, seg) in segs.iter().enumerate() {
                 if !seg.keep_kv {
                     continue;
@@ -193,7 +198,8 @@ impl MultiGameDecisionTransformer {
                 query.forward_rows(&ws.x_out[..r * d], r, &mut ws.q[..r * a])?;
                 r
             } else {
-                query.forward_rows(&ws.x[..m * d], m, &mut ws.q[..m * a])?;
+                let q = query.packed().ok_or_else(|| missing("query layer"))?;
+                q.forward_from_staged(&ws.x_staged, &mut ws.q[..m * a], &pool, Store);
                 m
             };
             let mut jobs = Vec::with_capacity(batch * segs.len() * nh);
@@ -275,9 +281,12 @@ impl MultiGameDecisionTransformer {
                 &ln_2.offset_v,
                 &mut ws.x[..rows * d],
             );
-            let hid = c.mlp_size();
-            up.forward_rows_with(&ws.x[..rows * d], rows, &mut ws.hidden[..rows * hid], Gelu)?;
-            down.forward_rows_with(&ws.hidden[..rows * hid], rows, &mut h[..rows * d], AddTo)?;
+            let (up, down) = (
+                up.packed().ok_or_else(|| missing("MLP layer"))?,
+                down.packed().ok_or_else(|| missing("MLP layer"))?,
+            );
+            up.forward_staged(&ws.x[..rows * d], rows, down, &mut ws.hidden, &pool, Gelu);
+            down.forward_from_staged(&ws.hidden, &mut h[..rows * d], &pool, AddTo);
         }
         let ln_f = self.final_norm();
         ops::layer_norm(

@@ -621,7 +621,64 @@ mod x86 {
             let kch = kchunk.min(kblocks - kc0);
             let first = kc0 == 0;
             let last = kc0 + kch == kblocks;
-            for (gi, jp) in panels.clone().enumerate() {
+            let mut gi = 0;
+            while gi < gw {
+                let jp = panels.start + gi;
+                if P == 1 && gi + 1 < gw {
+                    // Two panels at once, one row tile per call: each A
+                    // tile (from L2) feeds four products instead of two.
+                    let rows = t1 - t0;
+                    let npf1 = div_ceil(BKB / 64, rows);
+                    let (b0, b1) = (block(jp, kc0), block(jp + 1, kc0));
+                    let base = (kc0 / kchunk) * gw + gi + PF_AHEAD;
+                    let (next0, next1) = (block_at(base), block_at(base + 1));
+                    for (call, t) in (t0..t1).enumerate() {
+                        let (pair, half) = ((t - t0) / 2, (t - t0) % 2);
+                        let a = apack.add((t * kblocks + kc0) * 512);
+                        let c0 = cbuf.add((pair * gw + gi) * 32 * NP + half * 16 * NP);
+                        let c1 = cbuf.add((pair * gw + gi + 1) * 32 * NP + half * 16 * NP);
+                        let pf = |nb: Option<*const u8>| match nb {
+                            Some(nb) => (nb.add(call * npf1 * kch * 64), npf1),
+                            None => (b0, 0),
+                        };
+                        let ((pf0, np0), (pf1, np1)) = (pf(next0), pf(next1));
+                        tile_1x4(
+                            a,
+                            [b0 as *const u16, b1 as *const u16],
+                            [c0, c1],
+                            kch,
+                            first,
+                            [pf0, pf1],
+                            np0.min(np1),
+                        );
+                    }
+                    if last {
+                        for pair in 0..div_ceil(rows, 2) {
+                            for g in [gi, gi + 1] {
+                                let c = cbuf.add((pair * gw + g) * 32 * NP);
+                                let (row0, col) = ((t0 + 2 * pair) * 16, panels.start + g);
+                                match sink {
+                                    Sink::Rows(out) => {
+                                        finish(c, bias, out.get(), m, n, row0, col * NP, epi)
+                                    }
+                                    Sink::Tiles(dst) => finish_tiles::<P>(
+                                        c,
+                                        bias,
+                                        dst.get(),
+                                        m,
+                                        n,
+                                        mtiles,
+                                        row0,
+                                        col,
+                                        epi,
+                                    ),
+                                }
+                            }
+                        }
+                    }
+                    gi += 2;
+                    continue;
+                }
                 let b = block(jp, kc0);
                 let next = block_at((kc0 / kchunk) * gw + gi + PF_AHEAD);
                 let mut t = t0;
@@ -661,6 +718,7 @@ mod x86 {
                     t += if two { 2 } else { 1 };
                     call += 1;
                 }
+                gi += 1;
             }
             kc0 += kch;
         }
@@ -833,6 +891,82 @@ mod x86 {
             pf = inout(reg) pf => _,
             a0 = inout(reg) a0 => _,
             b = inout(reg) b => _,
+            n = inout(reg) kch => _,
+            options(nostack),
+        );
+    }
+
+    /// C (one row tile x the 32 columns of two panels: `c[0]`, `c[1]`,
+    /// 16 x 32 f32 each, row stride 128 B) (+)= the A tile x 4 B tiles over
+    /// `kch` k-blocks, prefetching `np` lines per k-block from each of
+    /// `pf`. Against [`tile_2x2`]: 5 tile loads per 4 products instead of
+    /// 4, but one A tile (from L2) per 4 products instead of two, and the B
+    /// tiles come from L1.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    unsafe fn tile_1x4(
+        a: *const u16,
+        b: [*const u16; 2],
+        c: [*mut f32; 2],
+        kch: usize,
+        zero: bool,
+        pf: [*const u8; 2],
+        np: usize,
+    ) {
+        asm!(
+            "test {zero:e}, {zero:e}",
+            "jz 2f",
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            "jmp 3f",
+            "2:",
+            "tileloadd tmm0, [{c0} + {s}*2]",
+            "tileloadd tmm1, [{c0} + {s}*2 + 64]",
+            "tileloadd tmm2, [{c1} + {s}*2]",
+            "tileloadd tmm3, [{c1} + {s}*2 + 64]",
+            "3:",
+            "tileloadd tmm4, [{a} + {s}*1]",
+            "tileloadd tmm6, [{b0} + {s}*1]",
+            "tileloadd tmm7, [{b0} + {s}*1 + 1024]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tileloadd tmm5, [{b1} + {s}*1]",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tileloadd tmm6, [{b1} + {s}*1 + 1024]",
+            "tdpbf16ps tmm2, tmm4, tmm5",
+            "tdpbf16ps tmm3, tmm4, tmm6",
+            "mov {t}, {np}",
+            "test {t}, {t}",
+            "jz 5f",
+            "4:",
+            "prefetcht1 [{pf0}]",
+            "prefetcht1 [{pf1}]",
+            "add {pf0}, 64",
+            "add {pf1}, 64",
+            "dec {t}",
+            "jnz 4b",
+            "5:",
+            "add {a}, 1024",
+            "add {b0}, 2048",
+            "add {b1}, 2048",
+            "dec {n}",
+            "jnz 3b",
+            "tilestored [{c0} + {s}*2], tmm0",
+            "tilestored [{c0} + {s}*2 + 64], tmm1",
+            "tilestored [{c1} + {s}*2], tmm2",
+            "tilestored [{c1} + {s}*2 + 64], tmm3",
+            zero = in(reg) zero as u32,
+            c0 = in(reg) c[0],
+            c1 = in(reg) c[1],
+            s = in(reg) 64usize,
+            np = in(reg) np,
+            t = out(reg) _,
+            pf0 = inout(reg) pf[0] => _,
+            pf1 = inout(reg) pf[1] => _,
+            a = inout(reg) a => _,
+            b0 = inout(reg) b[0] => _,
+            b1 = inout(reg) b[1] => _,
             n = inout(reg) kch => _,
             options(nostack),
         );

@@ -201,6 +201,9 @@ impl Engine {
             .collect::<Option<_>>()
             .ok_or_else(|| Error::Usage("first pass count mismatch".into()))?;
         let first = mgdt::FirstPass::concat(&per_window.iter().collect::<Vec<_>>())?;
+        // `first` now shares every window's keys and values: once it is
+        // recycled after pass 2 they are the model's to reuse.
+        drop(per_window);
         let return_logits: Vec<Vec<f32>> =
             first.return_logits.to_vec2().map_err(mgdt::Error::from)?;
 
@@ -242,6 +245,7 @@ impl Engine {
             self.model.second_pass(&inputs, &first)?
         };
         let action_logits: Vec<Vec<f32>> = action_logits.to_vec2().map_err(mgdt::Error::from)?;
+        self.model.recycle(first);
 
         let mut out = Vec::with_capacity(b);
         for (i, ((target, target_return), logits)) in

@@ -1,25 +1,51 @@
-//! The AMX bf16 kernel: `tdpbf16ps` through stable `asm!` (Rust's AMX
-//! intrinsics are nightly-only).
+//! The AMX kernels: `tdpbf16ps` through stable `asm!` (Rust's AMX
+//! intrinsics are nightly-only), in two layouts:
+//!
+//! - `P = 1` ([`crate::Kernel::Bf16Amx`], fast mode): weights and
+//!   activations rounded to bf16;
+//! - `P = 3` ([`crate::Kernel::F32AmxSplit`], exact mode): every f32 weight
+//!   and activation split into three bf16 parts that sum to it exactly
+//!   ([`split`]), and the six products of parts that carry f32's 24 bits
+//!   per k. The three left out are below 2^-25 of `a b`; products of bf16
+//!   values are exact in the f32 accumulator, so the result is as accurate
+//!   as an f32 FMA loop (`tests/correctness.rs` holds it to the f32 `gemm`
+//!   crate's own error against f64) at six times the tile work, which AMX
+//!   still does faster than the FMA units: the 40 GEMMs of a 200M step took
+//!   4.35 s against 7.23 s for the AVX-512 f32 kernel at M = 4864 and
+//!   180 against 206 ms at M = 152, same run (2026-12-12, 14:12 UTC).
 //!
 //! Design:
 //! - all 8 tiles are 16 rows x 64 bytes: C tiles tmm0-3 (16 x 16 f32),
 //!   A tiles tmm4-5 (16 rows x 32 bf16), B tiles tmm6-7 (16 k-pairs x 16
 //!   columns, the "VNNI" pair layout `tdpbf16ps` expects);
-//! - a 2 x 2 block of C tiles (32 rows x 32 columns) per micro-kernel call,
-//!   1 x 2 for a last odd row tile;
-//! - weights packed once into `[panel of 32 cols][k-block of 32][2 tiles]`
-//!   1 KiB tiles in 2 MiB huge pages (see `scratch`);
+//! - `P = 1`: one row tile x the 32 columns of two panels per tile call
+//!   (4 C tiles; each A tile, read from L2, feeds four products, the B
+//!   tiles come from L1), a 2 x 2 block of row tiles x one panel for a
+//!   group's last odd panel (1 x 2 for a last odd row tile). One row tile
+//!   x two panels against 2 x 2: 1250-1369 against 1353-1445 ms per 40-GEMM
+//!   step at M = 4864 in three paired runs, 39-51 against 42-52 ms at M = 152;
+//! - `P = 3`: 2 x 2 row tiles x one panel, the six part products per
+//!   k-block in an order that reloads two of the four operand tiles between
+//!   groups of four products, each load right after the last product that
+//!   reads its tile (tiles are not renamed): 4.35-4.5 against 4.8-5.4 s at
+//!   M = 4864 for the plain order;
+//! - weights packed once into `[panel of 32 cols][k-block of 32][P parts][2
+//!   tiles]` 1 KiB tiles in 2 MiB huge pages (see `scratch`);
 //! - activations rounded to bf16 (AVX-512, the rounding of
 //!   [`crate::f32_to_bf16_bits`]) and packed per call into
-//!   `[row tile][k-block][16][32]` 1 KiB tiles, by both threads in parts of
-//!   one row tile x 512 values of k;
+//!   `[row tile][k-block][P][16][32]` 1 KiB tiles, by both threads in parts
+//!   of one row tile x 512 values of k, or given packed
+//!   ([`crate::Staged`]): a layer can also round its finished blocks
+//!   straight into the next layer's tiles, so the MLP's hidden layer is
+//!   never written in f32;
 //! - work units of up to 16 pairs of row tiles x a group of column panels,
-//!   taken dynamically. Inside a unit: K chunk (8 k-blocks = 256 values)
-//!   outermost, then panel, then pair, so the chunk's activations stay in
-//!   L2 across the unit's panels and a panel's 16 KiB chunk of weights stays
-//!   in L1 across the pairs; f32 partial sums wait in a per-thread buffer
-//!   (at most 512 KiB) between chunks, and the last chunk finishes each
-//!   32 x 32 block (bias, epilogue, AVX-512) into `out` while it is hot;
+//!   taken dynamically. Inside a unit: K chunk (8 k-blocks = 256 values,
+//!   4 for `P = 3`) outermost, then panel, then row tiles, so the chunk's
+//!   activations stay in L2 across the unit's panels and a panel's chunk of
+//!   weights stays in L1 across the row tiles; f32 partial sums wait in a
+//!   per-thread buffer (at most 512 KiB) between chunks, and the last chunk
+//!   finishes each 32 x 32 block (bias, epilogue, AVX-512) into the output
+//!   while it is hot;
 //! - every tile call `prefetcht1`s its share of the weights two panel-chunks
 //!   ahead, so the DRAM stream never waits for a whole chunk;
 //! - the column group is ~1/8 of the panels where the activations stay in
@@ -36,7 +62,9 @@
 //!   is about the SUM of compute (1.9 TFLOP/s per core with operands in
 //!   cache) and streaming (11-12 GB/s per core) time: on this VM an AMX core
 //!   does not overlap the two (a microbenchmark of the bare loop gave the
-//!   same sum, whatever the prefetch distance or hint), so 28 ms was not
+//!   same sum, whatever the prefetch distance or hint; one thread computing
+//!   while the other only streams the next matrices' weights was no faster
+//!   than that one thread alone: 66-72 ms either way), so 28 ms was not
 //!   reached;
 //! - M = 4864: 1.93-2.07 -> 1.28-1.36 s (0.92-0.99 -> 1.40-1.49 TFLOP/s):
 //!   the previous order re-read a 512-row block's activations from DRAM for
@@ -44,12 +72,15 @@
 //!   column group, weights per row block, 25-100 MB f32 inputs and outputs
 //!   per layer), short of 2.5 TFLOP/s.
 //! - Tried, not kept: K chunks of 16 (slower: 1.9 vs 1.5 ms on a
-//!   1280 x 3840 layer at M = 152) or 4 and 6 (no better); prefetching 1, 4,
+//!   1280 x 3840 layer at M = 152) or 4 and 6 (no better; 4 is 10-20%
+//!   slower at M = 4864 with two panels per call); prefetching 1, 4,
 //!   8 or 16 chunks ahead (no better than 2); one prefetch per 1-4 KiB
 //!   leaving the rest to the hardware prefetcher (15-20% slower); software
 //!   prefetch of the activations into L1 (slower); whole-K runs with the
 //!   sums in tiles at large M (5-10% slower than the chunked order);
-//!   partial-sum budgets of 256 KiB and 1 MiB (no better).
+//!   partial-sum budgets of 256 KiB and 1 MiB (no better); loading the
+//!   next k-block's operands of the 2 x 2 call right after their tiles'
+//!   last readers (within noise).
 //!
 //! Tile configuration is per thread: each thread loads it before its first
 //! work unit of a job and releases the tiles at the end, so a pool thread

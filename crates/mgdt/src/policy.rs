@@ -206,6 +206,27 @@ impl MultiGameDecisionTransformer {
         self.head_logits(self.heads().1, x.batch, &out.h)
     }
 
+    /// Hands a first pass the caller is done with back to the model: the
+    /// key-value buffers no other copy of `first` still shares are reused by
+    /// the next pass of a packed backend, so a steady stream of steps does
+    /// not allocate them anew (3.7 MB per window for the 200M model).
+    pub fn recycle(&self, first: FirstPass) {
+        if self.pool().is_none() {
+            return; // the candle path allocates its own
+        }
+        let Ok(mut ws) = self.workspace().lock() else {
+            return; // a pass panicked: nothing worth reusing
+        };
+        for w in first.cache.windows {
+            if ws.kv_free.len() >= crate::sliced::KV_FREE_MAX {
+                break;
+            }
+            if let Ok(v) = Arc::try_unwrap(w) {
+                ws.kv_free.push(v);
+            }
+        }
+    }
+
     /// Pass 2 of this step fused with pass 1 of the next: the next window's
     /// timestep-0 frame is this window's timestep-1 frame, already known, and
     /// its patch tokens are independent of everything else, so their rows

@@ -45,7 +45,14 @@ pub(crate) struct Workspace {
     /// Attention masks by (query slots, cached key slots); a policy pass
     /// has two kinds of segment, so this holds two entries.
     masks: Vec<(Vec<usize>, Vec<usize>, Arc<SegmentMask>)>,
+    /// Key-value buffers of first passes the caller is done with
+    /// ([`MultiGameDecisionTransformer::recycle`]): the next pass fills
+    /// them instead of allocating its own (3.7 MB per window for 200M).
+    pub(crate) kv_free: Vec<Vec<f32>>,
 }
+
+/// At most this many spare key-value buffers are kept.
+pub(crate) const KV_FREE_MAX: usize = 256;
 
 impl Workspace {
     /// The mask of `seg`, computed on first use.
@@ -142,7 +149,21 @@ impl MultiGameDecisionTransformer {
                 } else {
                     0
                 };
-                (0..batch).map(|_| Vec::with_capacity(size)).collect()
+                (0..batch)
+                    .map(|_| {
+                        if size == 0 {
+                            return Vec::new();
+                        }
+                        match ws.kv_free.iter().position(|v| v.capacity() >= size) {
+                            Some(i) => {
+                                let mut v = ws.kv_free.swap_remove(i);
+                                v.clear();
+                                v
+                            }
+                            None => Vec::with_capacity(size),
+                        }
+                    })
+                    .collect()
             })
             .collect();
         // The out rows of every (window, segment), window-major.

@@ -92,7 +92,9 @@ pub enum Kernel {
     /// accumulated in f32. The products left out are below 2^-25 of each
     /// `a b`, under f32's own rounding, so this is an exact-mode kernel;
     /// it does six times the tile work of [`Kernel::Bf16Amx`] and reads
-    /// 6 bytes per weight.
+    /// 6 bytes per weight. (An infinite input splits into `inf` and NaN
+    /// parts, so it gives NaN where an FMA kernel gives `inf` or NaN; the
+    /// model's activations are finite.)
     F32AmxSplit,
     /// bf16 weights in AMX tile layout, `tdpbf16ps` (packing and epilogues
     /// use AVX-512F, which every AMX CPU has).

@@ -25,8 +25,9 @@ pub enum MatmulBackend {
     /// candle's own matmul on the weights as stored (the plain reference path).
     Candle,
     /// The weights packed once at load for the `mgdt-kernels` kernels:
-    /// `F32` is exact (AVX-512 where the CPU has it, else a portable
-    /// kernel), `Bf16` is the fast mode (bf16 weights and activations, f32
+    /// `F32` is exact (AMX on operands split into three bf16 parts where
+    /// the CPU has AMX, else AVX-512, else a portable kernel), `Bf16` is
+    /// the fast mode (bf16 weights and activations, f32
     /// accumulation; AMX where the CPU has it).
     Packed {
         /// Arithmetic of the matmuls.

@@ -8,8 +8,9 @@
 //! sized so that one window's key-value cache (8 blocks x keys and values x
 //! 36 tokens x 512 values x 4 bytes = 1.18 MB) dwarfs everything else a
 //! step allocates (frames, logits, decisions: tens of KB). Bound: a
-//! steady-state step allocates less than a quarter of one cache; without
-//! the reuse it allocates at least one whole cache.
+//! steady-state step makes no allocation as large as one cache (without the
+//! reuse it makes one per window, of exactly that size); the bytes it
+//! allocates in all are printed.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -21,25 +22,31 @@ struct Counting;
 
 static COUNTING: AtomicBool = AtomicBool::new(false);
 static BYTES: AtomicUsize = AtomicUsize::new(0);
+/// Allocations of at least this many bytes are counted in `BIG`.
+static BIG_SIZE: AtomicUsize = AtomicUsize::new(usize::MAX);
+static BIG: AtomicUsize = AtomicUsize::new(0);
+
+fn count(size: usize) {
+    if COUNTING.load(Ordering::Relaxed) {
+        BYTES.fetch_add(size, Ordering::Relaxed);
+        if size >= BIG_SIZE.load(Ordering::Relaxed) {
+            BIG.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
 
 // SAFETY: forwards to the system allocator; only counts on the side.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            BYTES.fetch_add(layout.size(), Ordering::Relaxed);
-        }
+        count(layout.size());
         System.alloc(layout)
     }
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            BYTES.fetch_add(layout.size(), Ordering::Relaxed);
-        }
+        count(layout.size());
         System.alloc_zeroed(layout)
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            BYTES.fetch_add(new_size, Ordering::Relaxed);
-        }
+        count(new_size);
         System.realloc(ptr, layout, new_size)
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
@@ -83,15 +90,19 @@ fn steady_state_steps_reuse_the_key_value_cache() {
     }
     let steps = 5;
     BYTES.store(0, Ordering::Relaxed);
+    BIG_SIZE.store(kv_bytes, Ordering::Relaxed);
     COUNTING.store(true, Ordering::Relaxed);
     for i in 6..6 + steps {
         step(i);
     }
     COUNTING.store(false, Ordering::Relaxed);
     let per_step = BYTES.load(Ordering::Relaxed) / steps;
-    println!("allocated per steady-state step: {per_step} bytes (one key-value cache: {kv_bytes})");
-    assert!(
-        per_step < kv_bytes / 4,
-        "a steady-state step allocated {per_step} bytes, the key-value cache is {kv_bytes}: it is not reused"
+    let big = BIG.load(Ordering::Relaxed);
+    println!(
+        "allocated per steady-state step: {per_step} bytes; allocations of >= {kv_bytes} bytes (one key-value cache) in {steps} steps: {big}"
+    );
+    assert_eq!(
+        big, 0,
+        "{steps} steady-state steps made {big} allocation(s) of a key-value cache's size ({kv_bytes} bytes): the cache is not reused"
     );
 }

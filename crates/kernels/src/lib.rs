@@ -493,6 +493,12 @@ impl PackedLinear {
             self.amx(Input::Rows(x), m, Output::Tiles(out.tiles_mut()), pool, epi);
             return;
         }
+        if parts == 0 {
+            // `next` reads f32 rows: write them in place.
+            out.set(m, n, 0);
+            self.forward_with(x, m, &mut out.rows[..m * n], pool, epi);
+            return;
+        }
         let mut rows = std::mem::take(&mut out.scratch);
         rows.resize(m * n, 0.0);
         self.forward_with(x, m, &mut rows, pool, epi);

@@ -638,6 +638,12 @@ mod x86 {
         // Lines of the next panel-chunk each tile call prefetches per
         // k-block, so that all calls of a block together cover its 32
         // lines per k-block.
+        // The finished 32 x 32 block of sums at `c` whose top-left output
+        // element is row `row0` of panel `jp`, into the sink.
+        let finish_block = |c: *const f32, row0: usize, jp: usize| match sink {
+            Sink::Rows(out) => finish(c, bias, out.get(), m, n, row0, jp * NP, epi),
+            Sink::Tiles(dst) => finish_tiles::<P>(c, bias, dst.get(), m, n, mtiles, row0, jp, epi),
+        };
         let kchunk = if P == 1 { KCH } else { KCH3 };
         let npf = div_ceil(BKB * P / 64, calls);
         let bbase = bpack as *const u8;
@@ -687,23 +693,7 @@ mod x86 {
                         for pair in 0..div_ceil(rows, 2) {
                             for g in [gi, gi + 1] {
                                 let c = cbuf.add((pair * gw + g) * 32 * NP);
-                                let (row0, col) = ((t0 + 2 * pair) * 16, panels.start + g);
-                                match sink {
-                                    Sink::Rows(out) => {
-                                        finish(c, bias, out.get(), m, n, row0, col * NP, epi)
-                                    }
-                                    Sink::Tiles(dst) => finish_tiles::<P>(
-                                        c,
-                                        bias,
-                                        dst.get(),
-                                        m,
-                                        n,
-                                        mtiles,
-                                        row0,
-                                        col,
-                                        epi,
-                                    ),
-                                }
+                                finish_block(c, (t0 + 2 * pair) * 16, panels.start + g);
                             }
                         }
                     }
@@ -737,14 +727,7 @@ mod x86 {
                         (false, _) => tile3_1x2(a0, b, c, kch, first, pf, np),
                     }
                     if last {
-                        match sink {
-                            Sink::Rows(out) => {
-                                finish(c, bias, out.get(), m, n, t * 16, jp * NP, epi)
-                            }
-                            Sink::Tiles(dst) => {
-                                finish_tiles::<P>(c, bias, dst.get(), m, n, mtiles, t * 16, jp, epi)
-                            }
-                        }
+                        finish_block(c, t * 16, jp);
                     }
                     t += if two { 2 } else { 1 };
                     call += 1;

@@ -318,7 +318,6 @@ mod x86 {
         epi: Epilogue,
     ) {
         let plan = Plan::new(m, n, k, pool.threads());
-        let (kblocks, mtiles) = (plan.kblocks, plan.mtiles);
         let mut scratch = pool.lock_scratch();
         let (apack, xs) = match input {
             Input::Rows(x) => (
@@ -340,10 +339,7 @@ mod x86 {
         let next_unit = AtomicUsize::new(0);
         let slots = AtomicUsize::new(0);
         let units = plan.units();
-        // Packing parts: a row tile x PACK_KB k-blocks, so that even 3 row
-        // tiles (M = 36) split evenly between the threads.
-        let kparts = div_ceil(kblocks, PACK_KB);
-        let parts = if xs.is_some() { mtiles * kparts } else { 0 };
+        let parts = if xs.is_some() { pack_parts(m, k) } else { 0 };
         pool.run_job(&|| {
             // Rows are packed first; pre-packed tiles skip this.
             while let Some(xs) = xs {
@@ -351,16 +347,11 @@ mod x86 {
                 if part >= parts {
                     break;
                 }
-                let (mt, kp) = (part / kparts, part % kparts);
-                let kbs = kp * PACK_KB..((kp + 1) * PACK_KB).min(kblocks);
-                // SAFETY: each part (row tile, k-blocks) of the scratch is
-                // written by the one thread that took it; x holds m*k
-                // floats; the AMX kernel is only chosen on CPUs with
-                // AVX-512F.
-                unsafe {
-                    let dst = apack.get().add(mt * kblocks * 512 * P);
-                    pack_rows_avx512::<P>(xs.get(), m, k, mt, kbs, dst)
-                };
+                // SAFETY: each part of the scratch is written by the one
+                // thread that took it; x holds m*k floats; the scratch holds
+                // tile_values(m, k); the AMX kernel is only chosen on CPUs
+                // with AVX-512F.
+                unsafe { pack_part::<P>(xs.get(), m, k, part, apack.get()) };
                 packed_parts.fetch_add(1, Ordering::Release);
             }
             wait_until(|| packed_parts.load(Ordering::Acquire) == parts);
@@ -425,10 +416,8 @@ mod x86 {
         dst: &mut [u16],
         pool: &Pool,
     ) {
-        let (kblocks, mtiles) = (div_ceil(k, KB), div_ceil(m, 16));
         assert!(x.len() >= m * k && dst.len() >= super::tile_values::<P>(m, k));
-        let kparts = div_ceil(kblocks, PACK_KB);
-        let parts = mtiles * kparts;
+        let parts = pack_parts(m, k);
         let next = AtomicUsize::new(0);
         let xs = SendPtr::from_const(x.as_ptr());
         let dp = SendPtr::new(dst.as_mut_ptr());
@@ -437,21 +426,36 @@ mod x86 {
             if part >= parts {
                 break;
             }
-            let (mt, kp) = (part / kparts, part % kparts);
-            let kbs = kp * PACK_KB..((kp + 1) * PACK_KB).min(kblocks);
             // SAFETY: as in `forward`'s packing: disjoint parts, sizes
             // checked above, AVX-512F present where AMX is.
-            unsafe {
-                pack_rows_avx512::<P>(
-                    xs.get(),
-                    m,
-                    k,
-                    mt,
-                    kbs,
-                    dp.get().add(mt * kblocks * 512 * P),
-                )
-            };
+            unsafe { pack_part::<P>(xs.get(), m, k, part, dp.get()) };
         });
+    }
+
+    /// Packing parts of an `m x k` input: a row tile x PACK_KB k-blocks each,
+    /// so that even 3 row tiles (M = 36) split evenly between the threads.
+    fn pack_parts(m: usize, k: usize) -> usize {
+        div_ceil(m, 16) * div_ceil(div_ceil(k, KB), PACK_KB)
+    }
+
+    /// Packs part `part` (of [`pack_parts`]) of `x` (`m x k` f32 rows) into
+    /// the `P`-part A tiles at `tiles`.
+    ///
+    /// # Safety
+    /// As [`pack_rows_avx512`]; `tiles` holds [`super::tile_values`]`(m, k)`
+    /// values and no other thread writes this part.
+    unsafe fn pack_part<const P: usize>(
+        x: *const f32,
+        m: usize,
+        k: usize,
+        part: usize,
+        tiles: *mut u16,
+    ) {
+        let kblocks = div_ceil(k, KB);
+        let kparts = div_ceil(kblocks, PACK_KB);
+        let (mt, kp) = (part / kparts, part % kparts);
+        let kbs = kp * PACK_KB..((kp + 1) * PACK_KB).min(kblocks);
+        pack_rows_avx512::<P>(x, m, k, mt, kbs, tiles.add(mt * kblocks * 512 * P))
     }
 
     /// As [`finish`], but rounds `epi(c + bias)` into the `P`-part A tiles

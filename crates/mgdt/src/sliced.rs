@@ -55,6 +55,22 @@ pub(crate) struct Workspace {
 pub(crate) const KV_FREE_MAX: usize = 256;
 
 impl Workspace {
+    /// An empty buffer for `size` key-value values: a recycled one where
+    /// one is large enough, else a new one.
+    fn take_kv(&mut self, size: usize) -> Vec<f32> {
+        if size == 0 {
+            return Vec::new();
+        }
+        match self.kv_free.iter().position(|v| v.capacity() >= size) {
+            Some(i) => {
+                let mut v = self.kv_free.swap_remove(i);
+                v.clear();
+                v
+            }
+            None => Vec::with_capacity(size),
+        }
+    }
+
     /// The mask of `seg`, computed on first use.
     fn mask(&mut self, c: &Config, seg: &Segment<'_>) -> Arc<SegmentMask> {
         let prefix = seg.prefix.map_or(&[][..], |p| p.slots());
@@ -149,21 +165,7 @@ impl MultiGameDecisionTransformer {
                 } else {
                     0
                 };
-                (0..batch)
-                    .map(|_| {
-                        if size == 0 {
-                            return Vec::new();
-                        }
-                        match ws.kv_free.iter().position(|v| v.capacity() >= size) {
-                            Some(i) => {
-                                let mut v = ws.kv_free.swap_remove(i);
-                                v.clear();
-                                v
-                            }
-                            None => Vec::with_capacity(size),
-                        }
-                    })
-                    .collect()
+                (0..batch).map(|_| ws.take_kv(size)).collect()
             })
             .collect();
         // The out rows of every (window, segment), window-major.

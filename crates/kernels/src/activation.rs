@@ -1,12 +1,17 @@
 //! The tanh-approximated GELU and the epilogues the kernels apply to
 //! `x @ w + b` before it is stored, so the model never re-reads an output.
 //!
-//! `tanh(u)` is evaluated as `sign(u) (1 - e) / (1 + e)` with
-//! `e = exp(-2|u|)` from a range-reduced degree-7 polynomial; its absolute
-//! error is below 1e-6 (tested against f64). There is one scalar definition
-//! ([`gelu_tanh`]) and, on x86-64, an AVX-512 version that performs the same
-//! IEEE operations in the same order (no fused multiply-adds), so every
-//! kernel's GELU gives bit-identical numbers (tested).
+//! `0.5 x (1 + tanh(u))` is evaluated as the equal `x sigmoid(2u)`, i.e.
+//! `x w / (1 + e)` with `e = exp(-2|u|)` (from a range-reduced degree-7
+//! polynomial) and `w = e` for `u < 0`, `1` otherwise: one exponential and
+//! one division, no cancellation near 0 and none for large `|x|`. Its
+//! absolute error is below 1e-6 (tested against f64). There is one scalar
+//! definition ([`gelu_tanh`]) and, on x86-64, an AVX-512 version that
+//! performs the same IEEE operations in the same order, multiply-adds fused
+//! in both, so every kernel's GELU gives bit-identical numbers (tested).
+//! Fused multiply-adds halve the GELU's instruction count: it is the
+//! largest elementwise cost of a large-batch step (a quarter of a billion
+//! values per 32 windows).
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -14,7 +19,8 @@ use crate::util::SendPtr;
 use crate::{Epilogue, Pool};
 
 const SQRT_2_OVER_PI: f32 = 0.797_884_6;
-const GELU_C: f32 = 0.044_715;
+/// `sqrt(2/pi) * 0.044715`: `u = x (sqrt(2/pi) + this x^2)`.
+const SQRT_2_OVER_PI_C: f32 = 0.035_677_407;
 const LOG2E: f32 = std::f32::consts::LOG2_E;
 const LN2_HI: f32 = 0.693_145_75;
 const LN2_LO: f32 = 1.428_606_8e-6;
@@ -71,12 +77,46 @@ pub fn exp_nonpositive(z: f32) -> f32 {
 /// assert!((gelu_tanh(1.0) - 0.841_192).abs() < 1e-6);
 /// assert!(gelu_tanh(-10.0).abs() < 1e-6);
 /// ```
-#[inline(always)]
+#[inline]
 pub fn gelu_tanh(x: f32) -> f32 {
-    let u = SQRT_2_OVER_PI * (x + GELU_C * x * x * x);
-    let e = exp_nonpositive(-2.0 * u.abs());
-    let t = ((1.0 - e) / (1.0 + e)).copysign(u);
-    0.5 * x * (1.0 + t)
+    // `mul_add` is one instruction only where the CPU has FMA and the code
+    // is compiled for it; elsewhere it is libm's (correctly rounded, so the
+    // same bits, slower).
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: FMA checked just above.
+        return unsafe { gelu_tanh_fma(x) };
+    }
+    gelu_tanh_fused(x)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "fma")]
+unsafe fn gelu_tanh_fma(x: f32) -> f32 {
+    gelu_tanh_fused(x)
+}
+
+/// [`gelu_tanh`]'s operations; `x86::gelu16` performs the same ones.
+#[inline(always)]
+fn gelu_tanh_fused(x: f32) -> f32 {
+    let u = x * (x * x).mul_add(SQRT_2_OVER_PI_C, SQRT_2_OVER_PI);
+    // max(NaN, -87) is -87, as _mm512_max_ps(NaN, -87).
+    let z = (-2.0 * u.abs()).max(EXP_MIN);
+    let kf = z.mul_add(LOG2E, MAGIC);
+    let ki = kf.to_bits() as i32 - MAGIC.to_bits() as i32;
+    let k = kf - MAGIC;
+    let r = (-k).mul_add(LN2_LO, (-k).mul_add(LN2_HI, z));
+    let p = r.mul_add(P7, P6);
+    let p = r.mul_add(p, P5);
+    let p = r.mul_add(p, P4);
+    let p = r.mul_add(p, P3);
+    let p = r.mul_add(p, P2);
+    let p = r.mul_add(p, 1.0);
+    let p = r.mul_add(p, 1.0);
+    // k is an integer in [-126, 0]: 2^k is a normal float.
+    let e = p * f32::from_bits(((ki + 127) as u32) << 23);
+    let w = if u < 0.0 { e } else { 1.0 };
+    x * w / (1.0 + e)
 }
 
 /// Elements per part of [`gelu_tanh_inplace`]: big enough that handing out
@@ -167,44 +207,43 @@ pub(crate) mod x86 {
     #[inline]
     pub(crate) unsafe fn gelu16(x: __m512) -> __m512 {
         let set = _mm512_set1_ps;
-        let x3 = _mm512_mul_ps(_mm512_mul_ps(_mm512_mul_ps(set(GELU_C), x), x), x);
-        let u = _mm512_mul_ps(set(SQRT_2_OVER_PI), _mm512_add_ps(x, x3));
-        let sign = _mm512_set1_epi32(i32::MIN);
-        let ui = _mm512_castps_si512(u);
-        let uabs = _mm512_castsi512_ps(_mm512_andnot_si512(sign, ui));
+        let t = _mm512_fmadd_ps(
+            _mm512_mul_ps(x, x),
+            set(SQRT_2_OVER_PI_C),
+            set(SQRT_2_OVER_PI),
+        );
+        let u = _mm512_mul_ps(x, t);
+        let uabs = _mm512_castsi512_ps(_mm512_andnot_si512(
+            _mm512_set1_epi32(i32::MIN),
+            _mm512_castps_si512(u),
+        ));
         // max(NaN, -87) is -87 here as in f32::max.
         let z = _mm512_max_ps(_mm512_mul_ps(set(-2.0), uabs), set(EXP_MIN));
-        let k = _mm512_sub_ps(
-            _mm512_add_ps(_mm512_mul_ps(z, set(LOG2E)), set(MAGIC)),
-            set(MAGIC),
+        let kf = _mm512_fmadd_ps(z, set(LOG2E), set(MAGIC));
+        let ki = _mm512_sub_epi32(
+            _mm512_castps_si512(kf),
+            _mm512_set1_epi32(MAGIC.to_bits() as i32),
         );
-        let r = _mm512_sub_ps(
-            _mm512_sub_ps(z, _mm512_mul_ps(k, set(LN2_HI))),
-            _mm512_mul_ps(k, set(LN2_LO)),
-        );
-        let one = set(1.0);
-        let h = |c: f32, acc: __m512| _mm512_add_ps(set(c), _mm512_mul_ps(r, acc));
-        let p = h(P6, set(P7));
+        let k = _mm512_sub_ps(kf, set(MAGIC));
+        let r = _mm512_fnmadd_ps(k, set(LN2_LO), _mm512_fnmadd_ps(k, set(LN2_HI), z));
+        let h = |c: f32, acc: __m512| _mm512_fmadd_ps(r, acc, set(c));
+        let p = _mm512_fmadd_ps(r, set(P7), set(P6));
         let p = h(P5, p);
         let p = h(P4, p);
         let p = h(P3, p);
         let p = h(P2, p);
         let p = h(1.0, p);
         let p = h(1.0, p);
-        // k is an integer in [-126, 0]: the conversion is exact.
-        let ki = _mm512_cvttps_epi32(k);
         let scale = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(
             ki,
             _mm512_set1_epi32(127),
         )));
+        let one = set(1.0);
         let e = _mm512_mul_ps(p, scale);
-        let t = _mm512_div_ps(_mm512_sub_ps(one, e), _mm512_add_ps(one, e));
-        // t >= +0, so or-ing in u's sign bit is copysign.
-        let t = _mm512_castsi512_ps(_mm512_or_si512(
-            _mm512_castps_si512(t),
-            _mm512_and_si512(ui, sign),
-        ));
-        _mm512_mul_ps(_mm512_mul_ps(set(0.5), x), _mm512_add_ps(one, t))
+        // NaN < 0 is false, as in the scalar comparison.
+        let neg = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(u, _mm512_setzero_ps());
+        let w = _mm512_mask_blend_ps(neg, one, e);
+        _mm512_div_ps(_mm512_mul_ps(x, w), _mm512_add_ps(one, e))
     }
 
     /// [`super::gelu_slice`] with 16 lanes at a time (masked tail).

@@ -136,7 +136,7 @@ pub(crate) fn split<const P: usize>(v: f32) -> [u16; P] {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use x86::{forward, pack_input};
+pub(crate) use x86::{configure_tiles, forward, pack_input, release_tiles};
 
 /// A matmul's input: f32 rows, or A tiles already packed.
 pub(crate) enum Input<'a> {
@@ -551,7 +551,7 @@ mod x86 {
     ///
     /// # Safety
     /// AMX present and permitted.
-    unsafe fn configure_tiles() {
+    pub(crate) unsafe fn configure_tiles() {
         asm!("ldtilecfg [{}]", in(reg) &CONFIG as *const TileConfig, options(nostack, readonly));
     }
 
@@ -560,7 +560,7 @@ mod x86 {
     ///
     /// # Safety
     /// AMX present and permitted.
-    unsafe fn release_tiles() {
+    pub(crate) unsafe fn release_tiles() {
         asm!("tilerelease", options(nostack, nomem));
     }
 

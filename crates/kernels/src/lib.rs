@@ -12,6 +12,8 @@
 //!   model never re-reads a matmul's output.
 //! - [`gelu_tanh`], [`gelu_tanh_inplace`]: the model's tanh GELU, the same
 //!   bits on every path.
+//! - [`tiles`]: small bf16 products on AMX for operands packed per call
+//!   (fast mode's attention).
 //! - [`Pool`]: the persistent worker threads the kernels run on.
 //! - [`cpu_features`]: what the CPU offers and which [`Kernel`] each
 //!   [`Precision`] uses; every choice is made at run time.
@@ -47,6 +49,7 @@ mod portable;
 mod scratch;
 #[cfg(target_arch = "x86_64")]
 pub mod simd;
+pub mod tiles;
 mod util;
 
 use std::fmt;

@@ -311,26 +311,7 @@ unsafe fn attend_head<const FMA: bool, const KS: usize, const ACC: usize>(
         let mut totals = [0f32; QB];
         for b in 0..nq {
             let sv = &mut s[b * nkp..b * nkp + lenp];
-            for &j in &mask.masked[qis[b]] {
-                sv[j as usize] = mask_value;
-            }
-            sv[lens[b]..].fill(mask_value);
-            let mut mx = [f32::NEG_INFINITY; LANES];
-            for c in sv.chunks_exact(LANES) {
-                for l in 0..LANES {
-                    mx[l] = if c[l] > mx[l] { c[l] } else { mx[l] };
-                }
-            }
-            let max = mx.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-            let mut tot = [0f32; LANES];
-            for c in sv.chunks_exact_mut(LANES) {
-                for l in 0..LANES {
-                    let e = exp_nonpositive(c[l] - max);
-                    c[l] = e;
-                    tot[l] += e;
-                }
-            }
-            totals[b] = tot.iter().sum::<f32>();
+            totals[b] = softmax_row(sv, &mask.masked[qis[b]], lens[b], mask_value);
         }
         // Weighted values, QB queries per value row.
         let mut acc = [[0f32; ACC]; QB];
@@ -360,6 +341,34 @@ unsafe fn attend_head<const FMA: bool, const KS: usize, const ACC: usize>(
             }
         }
     }
+}
+
+/// One query's logits `sv` (a multiple of 16 long) to unnormalised
+/// softmax weights in place, as the reference masks them: keys in `masked`
+/// and from `len` on get `MASK_VALUE` (not -inf), so their weights are
+/// exactly 0 next to any real logit. Returns the weights' sum.
+#[inline(always)]
+fn softmax_row(sv: &mut [f32], masked: &[u32], len: usize, mask_value: f32) -> f32 {
+    for &j in masked {
+        sv[j as usize] = mask_value;
+    }
+    sv[len..].fill(mask_value);
+    let mut mx = [f32::NEG_INFINITY; LANES];
+    for c in sv.chunks_exact(LANES) {
+        for l in 0..LANES {
+            mx[l] = if c[l] > mx[l] { c[l] } else { mx[l] };
+        }
+    }
+    let max = mx.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    let mut tot = [0f32; LANES];
+    for c in sv.chunks_exact_mut(LANES) {
+        for l in 0..LANES {
+            let e = exp_nonpositive(c[l] - max);
+            c[l] = e;
+            tot[l] += e;
+        }
+    }
+    tot.iter().sum::<f32>()
 }
 
 /// The logits of QB queries against keys `0..lenp` (`kt` is `[key_size][nkp]`),
@@ -560,6 +569,95 @@ unsafe fn attend_head_avx512(
     }
 }
 
+/// Per-thread packed operands of [`attend_head_tiles`]: queries, keys,
+/// weights and values as bf16 tiles, logits, outputs and weight sums in
+/// f32. Grows to the largest head job, then stays.
+#[derive(Default)]
+struct TileScratch {
+    q: Vec<u16>,
+    k: Vec<u16>,
+    p: Vec<u16>,
+    v: Vec<u16>,
+    s: Vec<f32>,
+    o: Vec<f32>,
+    totals: Vec<f32>,
+}
+
+thread_local! {
+    static TILE_SCRATCH: std::cell::RefCell<TileScratch> =
+        std::cell::RefCell::new(TileScratch::default());
+}
+
+fn grow<T: Default + Clone>(v: &mut Vec<T>, len: usize) {
+    if v.len() < len {
+        v.resize(len, T::default());
+    }
+}
+
+/// [`attend_head`] in fast mode on AMX tiles: queries, keys, the
+/// unnormalised softmax weights and values are rounded to bf16 (as fast
+/// mode's matmuls round their operands) and multiplied with f32
+/// accumulation; masking and the softmax stay in f32 as in [`attend_head`].
+///
+/// # Safety
+/// As [`attention`]; [`mgdt_kernels::tiles::available`] and AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn attend_head_tiles(key_size: usize, job: &HeadJob<'_>, ts: &mut TileScratch) {
+    use mgdt_kernels::tiles;
+    let (keys, values, mask, queries) = (job.keys, job.values, job.mask, job.queries.clone());
+    let (nq, nk) = (queries.len(), keys.len());
+    let (mt, nt) = (nq.div_ceil(tiles::TILE_ROWS), nk.div_ceil(tiles::TILE_COLS));
+    let ldc = nt * tiles::TILE_COLS;
+    let q_row = |n: usize| std::slice::from_raw_parts(job.q.ptr.add(n * job.q.stride), key_size);
+    grow(&mut ts.q, tiles::a_len(nq, key_size));
+    grow(&mut ts.k, tiles::b_len(key_size, nk));
+    grow(&mut ts.s, mt * tiles::TILE_ROWS * ldc);
+    // The 1 / sqrt(key_size) goes into the queries (exact for the
+    // released key size 64, a power of two).
+    let scale = (key_size as f32).sqrt();
+    tiles::pack_a_scaled(nq, key_size, 1.0 / scale, q_row, &mut ts.q);
+    tiles::pack_b_columns(key_size, nk, |j| keys.row(j, key_size), &mut ts.k);
+    let dims = [mt, key_size.div_ceil(tiles::TILE_K), nt];
+    tiles::matmul(&ts.q, &ts.k, dims, &mut ts.s, ldc);
+    let mask_value = crate::model::MASK_VALUE as f32;
+    grow(&mut ts.totals, nq);
+    for (n, total) in ts.totals[..nq].iter_mut().enumerate() {
+        let qi = queries.start + n;
+        let len = mask.len[qi];
+        let lenp = len.div_ceil(LANES) * LANES;
+        let row = &mut ts.s[n * ldc..(n + 1) * ldc];
+        *total = softmax_row(&mut row[..lenp], &mask.masked[qi], len, mask_value);
+        // Keys past the query's range weigh exactly 0 in the product.
+        row[lenp..].fill(0.0);
+    }
+    let s = &ts.s;
+    grow(&mut ts.p, tiles::a_len(nq, nk));
+    grow(&mut ts.v, tiles::b_len(nk, key_size));
+    tiles::pack_a(nq, nk, |n| &s[n * ldc..n * ldc + nk], &mut ts.p);
+    tiles::pack_b_rows(nk, key_size, |j| values.row(j, key_size), &mut ts.v);
+    let dt = key_size.div_ceil(tiles::TILE_COLS);
+    let ldo = dt * tiles::TILE_COLS;
+    grow(&mut ts.o, mt * tiles::TILE_ROWS * ldo);
+    tiles::matmul(
+        &ts.p,
+        &ts.v,
+        [mt, nk.div_ceil(tiles::TILE_K), dt],
+        &mut ts.o,
+        ldo,
+    );
+    for (n, total) in ts.totals[..nq].iter().enumerate() {
+        let out = std::slice::from_raw_parts_mut(
+            (job.out.ptr as *mut f32).add(n * job.out.stride),
+            key_size,
+        );
+        let inv = 1.0 / total;
+        for (o, &a) in out.iter_mut().zip(&ts.o[n * ldo..n * ldo + key_size]) {
+            *o = a * inv;
+        }
+    }
+}
+
 /// One attention job: a head of one segment of one window.
 pub(crate) struct HeadJob<'a> {
     pub(crate) keys: KeyRows,
@@ -577,13 +675,23 @@ pub(crate) struct HeadJob<'a> {
 unsafe impl Send for HeadJob<'_> {}
 unsafe impl Sync for HeadJob<'_> {}
 
-/// Runs every head job on the pool.
+/// Runs every head job on the pool. With `bf16` (fast mode) and AMX
+/// usable, on tiles ([`attend_head_tiles`]); otherwise in f32 (AVX-512 or
+/// portable).
 ///
 /// # Safety
 /// Every job's pointers are valid for the rows its mask and queries name,
 /// and no two jobs write the same output values.
-pub(crate) unsafe fn attention(pool: &Pool, key_size: usize, jobs: &[HeadJob<'_>]) {
+pub(crate) unsafe fn attention(pool: &Pool, key_size: usize, jobs: &[HeadJob<'_>], bf16: bool) {
     let fast = has_avx512();
+    #[cfg(target_arch = "x86_64")]
+    if bf16 && fast && mgdt_kernels::tiles::available() {
+        pool.run(jobs.len(), |i| {
+            TILE_SCRATCH.with(|cell| attend_head_tiles(key_size, &jobs[i], &mut cell.borrow_mut()));
+        });
+        return;
+    }
+    let _ = bf16;
     pool.run(jobs.len(), |i| {
         let job = &jobs[i];
         ATTN_SCRATCH.with(|cell| {
@@ -723,7 +831,8 @@ mod tests {
                 // SAFETY: the buffers above hold every row the job names.
                 unsafe {
                     match build {
-                        0 => attention(&pool, ks, std::slice::from_ref(&job)),
+                        0 => attention(&pool, ks, std::slice::from_ref(&job), false),
+                        2 => attention(&pool, ks, std::slice::from_ref(&job), true),
                         _ => {
                             let (mut kt, mut s) = (Vec::new(), Vec::new());
                             attend_head::<false, 0, MAX_KS>(ks, &job, &mut kt, &mut s);
@@ -740,6 +849,31 @@ mod tests {
                         "key size {ks}, build {build}, value {i}: {g} vs {w}"
                     );
                 }
+            }
+            // Fast mode on AMX: queries, keys, weights and values rounded
+            // to bf16 (relative 2^-9 each). With |q|, |k|, |v| <= 2 a logit
+            // moves by at most 2 * 2^-9 * ks * 4 / sqrt(ks) = 0.25 at ks = 64
+            // in the worst case but ~0.02 typically; the outputs (|v| <= 2)
+            // are held to 0.05, about eight times what this test measures, and must
+            // differ from f32 somewhere (or the tiles did not run).
+            if mgdt_kernels::tiles::available() {
+                let got = run(2);
+                let worst = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(&g, &w)| (g as f64 - w).abs())
+                    .fold(0f64, f64::max);
+                assert!(worst < 0.05, "key size {ks}, tiles: max error {worst}");
+                assert!(
+                    worst > 1e-6,
+                    "key size {ks}: tiles gave f32's numbers ({worst})"
+                );
+                eprintln!("key size {ks}: bf16 tiles max abs error {worst:.2e}");
+            } else {
+                eprintln!(
+                    "skipping the AMX tiles build: {}",
+                    mgdt_kernels::cpu_features()
+                );
             }
         }
     }

@@ -191,6 +191,7 @@ impl MultiGameDecisionTransformer {
             let [up, down] = mlp.layers();
             let kv_layer = attn.packed_kv().ok_or_else(|| missing("key-value layer"))?;
             let last = i + 1 == c.num_layers;
+            let bf16 = kv_layer.precision() == mgdt_kernels::Precision::Bf16;
 
             ops::layer_norm(
                 &pool,
@@ -284,7 +285,7 @@ impl MultiGameDecisionTransformer {
             // `q_rows` (queries, outputs), `m` (own keys/values) or the
             // checked cache, none is resized while the jobs run, and each job
             // writes only its own rows x head columns of `attn`.
-            unsafe { ops::attention(&pool, ks, &jobs) };
+            unsafe { ops::attention(&pool, ks, &jobs, bf16) };
             drop(jobs);
 
             // Out projection, residual, MLP, residual (only the read rows in

@@ -5,7 +5,9 @@
 //! committed fixtures, for every window and timestep, KL(exact || fast) is at
 //! most 1e-3 for the action softmax (inverse temperature 1), for the sampled
 //! action distribution (top-percentile 50) wherever both modes keep the same
-//! actions, and for the tempered return distribution (softmax of 0.75 x logits).
+//! actions, and for the tempered return distribution (softmax of 0.75 x logits);
+//! and the same for the logits the agent step's two policy passes compute
+//! (the packed path, where fast mode's attention also runs in bf16 on AMX).
 //!
 //! The top-percentile filter is discontinuous: where two logits straddle the
 //! median within the bf16 error, the two modes keep different action sets and
@@ -125,6 +127,79 @@ fn bf16_stays_within_the_kl_bound_of_exact() {
         assert!(
             worst_logit > 0.0,
             "bf16 gave bit-identical logits: is the fast path in use?"
+        );
+    }
+}
+
+/// The agent step's two policy passes (the packed path that runs fast mode's
+/// attention on AMX tiles where the CPU has them) held to the same bound:
+/// the first pass's return logits and the second pass's action logits of
+/// every fixture window, fast against exact.
+#[test]
+fn bf16_policy_passes_stay_within_the_kl_bound_of_exact() {
+    for name in ["tiny", "tiny-alt"] {
+        let dir = common::fixture(name);
+        let w = Weights::load(dir.join("model.safetensors")).unwrap();
+        let exact = MultiGameDecisionTransformer::with_backend(&w, MatmulBackend::exact()).unwrap();
+        let fast = MultiGameDecisionTransformer::with_backend(
+            &w,
+            MatmulBackend::Packed {
+                precision: Precision::Bf16,
+                threads: 0,
+            },
+        )
+        .unwrap();
+        let cases = common::read(&dir.join("cases.safetensors"));
+        let obs = cases["observations"].u8();
+        let batch = cases["observations"].shape[0];
+        let (ret, act, rew) = (
+            cases["returns"].i32(),
+            cases["actions"].i32(),
+            cases["rewards"].f32(),
+        );
+        let x = Inputs {
+            batch,
+            observations: &obs,
+            returns: &ret,
+            actions: &act,
+            rewards: &rew,
+        };
+        let frame = exact.config().window * exact.config().frame_len();
+        let first_frames: Vec<u8> = obs
+            .chunks_exact(frame)
+            .flat_map(|win| win[..exact.config().frame_len()].to_vec())
+            .collect();
+        let rows = |t: &candle_core::Tensor| -> Vec<Vec<f32>> { t.to_vec2().unwrap() };
+        let (mut worst_logit, mut worst_kl) = (0f32, [0f64; 2]);
+        let (fe, ff) = (
+            exact.first_pass(batch, &first_frames).unwrap(),
+            fast.first_pass(batch, &first_frames).unwrap(),
+        );
+        for (ra, rb) in rows(&fe.return_logits).iter().zip(&rows(&ff.return_logits)) {
+            worst_logit = worst_logit.max(common::max_abs_diff(ra, rb));
+            worst_kl[0] = worst_kl[0].max(kl(&softmax(ra, 0.75), &softmax(rb, 0.75)));
+        }
+        let (ae, af) = (
+            exact.second_pass(&x, &fe).unwrap(),
+            fast.second_pass(&x, &ff).unwrap(),
+        );
+        for (ra, rb) in rows(&ae).iter().zip(&rows(&af)) {
+            worst_logit = worst_logit.max(common::max_abs_diff(ra, rb));
+            worst_kl[1] = worst_kl[1].max(kl(&softmax(ra, 1.0), &softmax(rb, 1.0)));
+        }
+        println!(
+            "{name}: policy passes, bf16 vs f32: max abs logit error {worst_logit:.2e}; max KL: return {:.2e}, action softmax {:.2e}",
+            worst_kl[0], worst_kl[1]
+        );
+        for (what, v) in ["return", "action softmax"].iter().zip(worst_kl) {
+            assert!(
+                v <= KL_BOUND,
+                "{name}: policy passes: {what} KL {v} > {KL_BOUND}"
+            );
+        }
+        assert!(
+            worst_logit > 0.0,
+            "bf16 policy passes gave bit-identical logits: is the fast path in use?"
         );
     }
 }

@@ -28,7 +28,10 @@ pub enum MatmulBackend {
     /// `F32` is exact (AMX on operands split into three bf16 parts where
     /// the CPU has AMX, else AVX-512, else a portable kernel), `Bf16` is
     /// the fast mode (bf16 weights and activations, f32
-    /// accumulation; AMX where the CPU has it).
+    /// accumulation; AMX where the CPU has it). On AMX the agent step's
+    /// attention (the policy passes) multiplies in bf16 too: queries,
+    /// keys, softmax weights and values rounded, the softmax in f32;
+    /// without AMX it stays f32.
     Packed {
         /// Arithmetic of the matmuls.
         precision: Precision,

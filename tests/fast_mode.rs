@@ -53,9 +53,20 @@ fn action_dist(x: &[f32]) -> Vec<f64> {
         .collect()
 }
 
-#[test]
-fn bf16_stays_within_the_kl_bound_of_exact() {
-    for name in ["tiny", "tiny-alt"] {
+/// A fixture's model in exact and in fast mode, and its cases' inputs
+/// (observations, returns, actions, rewards) with the batch size.
+struct Fixture {
+    exact: MultiGameDecisionTransformer,
+    fast: MultiGameDecisionTransformer,
+    batch: usize,
+    obs: Vec<u8>,
+    ret: Vec<i32>,
+    act: Vec<i32>,
+    rew: Vec<f32>,
+}
+
+impl Fixture {
+    fn load(name: &str) -> Fixture {
         let dir = common::fixture(name);
         let w = Weights::load(dir.join("model.safetensors")).unwrap();
         let exact = MultiGameDecisionTransformer::with_backend(&w, MatmulBackend::exact()).unwrap();
@@ -68,20 +79,34 @@ fn bf16_stays_within_the_kl_bound_of_exact() {
         )
         .unwrap();
         let cases = common::read(&dir.join("cases.safetensors"));
-        let (obs, ret, act, rew) = (
-            cases["observations"].u8(),
-            cases["returns"].i32(),
-            cases["actions"].i32(),
-            cases["rewards"].f32(),
-        );
-        let x = Inputs {
+        Fixture {
+            exact,
+            fast,
             batch: cases["observations"].shape[0],
-            observations: &obs,
-            returns: &ret,
-            actions: &act,
-            rewards: &rew,
-        };
-        let (a, b) = (exact.forward(&x).unwrap(), fast.forward(&x).unwrap());
+            obs: cases["observations"].u8(),
+            ret: cases["returns"].i32(),
+            act: cases["actions"].i32(),
+            rew: cases["rewards"].f32(),
+        }
+    }
+
+    fn inputs(&self) -> Inputs<'_> {
+        Inputs {
+            batch: self.batch,
+            observations: &self.obs,
+            returns: &self.ret,
+            actions: &self.act,
+            rewards: &self.rew,
+        }
+    }
+}
+
+#[test]
+fn bf16_stays_within_the_kl_bound_of_exact() {
+    for name in ["tiny", "tiny-alt"] {
+        let f = Fixture::load(name);
+        let x = f.inputs();
+        let (a, b) = (f.exact.forward(&x).unwrap(), f.fast.forward(&x).unwrap());
         let flat = |t: &candle_core::Tensor| -> Vec<Vec<f32>> {
             let d = t.dims().to_vec();
             t.reshape((d[0] * d[1], d[2])).unwrap().to_vec2().unwrap()
@@ -138,34 +163,11 @@ fn bf16_stays_within_the_kl_bound_of_exact() {
 #[test]
 fn bf16_policy_passes_stay_within_the_kl_bound_of_exact() {
     for name in ["tiny", "tiny-alt"] {
-        let dir = common::fixture(name);
-        let w = Weights::load(dir.join("model.safetensors")).unwrap();
-        let exact = MultiGameDecisionTransformer::with_backend(&w, MatmulBackend::exact()).unwrap();
-        let fast = MultiGameDecisionTransformer::with_backend(
-            &w,
-            MatmulBackend::Packed {
-                precision: Precision::Bf16,
-                threads: 0,
-            },
-        )
-        .unwrap();
-        let cases = common::read(&dir.join("cases.safetensors"));
-        let obs = cases["observations"].u8();
-        let batch = cases["observations"].shape[0];
-        let (ret, act, rew) = (
-            cases["returns"].i32(),
-            cases["actions"].i32(),
-            cases["rewards"].f32(),
-        );
-        let x = Inputs {
-            batch,
-            observations: &obs,
-            returns: &ret,
-            actions: &act,
-            rewards: &rew,
-        };
+        let f = Fixture::load(name);
+        let (x, exact, fast, batch) = (f.inputs(), &f.exact, &f.fast, f.batch);
         let frame = exact.config().window * exact.config().frame_len();
-        let first_frames: Vec<u8> = obs
+        let first_frames: Vec<u8> = f
+            .obs
             .chunks_exact(frame)
             .flat_map(|win| win[..exact.config().frame_len()].to_vec())
             .collect();

@@ -50,6 +50,33 @@ pub fn available() -> bool {
     f.avx512f && f.avx512_bf16 && f.amx_bf16 && f.amx_permitted
 }
 
+/// The checks every packing does before its unsafe part: tiles usable,
+/// `dst` holds `need` values, and `line(i)` (checked as it is read) at
+/// least `len` values; `what` names the function and the kind of line.
+fn checked_lines<'a>(
+    (what, line_kind): (&'static str, &'static str),
+    dst: &[u16],
+    need: usize,
+    len: usize,
+    line: impl Fn(usize) -> &'a [f32],
+) -> impl Fn(usize) -> &'a [f32] {
+    require();
+    assert!(
+        dst.len() >= need,
+        "{what}: dst holds {} values, needs {need}",
+        dst.len()
+    );
+    move |i: usize| {
+        let s = line(i);
+        assert!(
+            s.len() >= len,
+            "{what}: {line_kind} {i} has {} values, needs {len}",
+            s.len()
+        );
+        s
+    }
+}
+
 fn require() {
     assert!(
         available(),
@@ -89,25 +116,10 @@ pub fn pack_a_scaled<'a>(
     row: impl Fn(usize) -> &'a [f32],
     dst: &mut [u16],
 ) {
-    require();
-    assert!(
-        dst.len() >= a_len(m, k),
-        "pack_a: dst holds {} values, needs {}",
-        dst.len(),
-        a_len(m, k)
-    );
-    let checked = |i: usize| {
-        let s = row(i);
-        assert!(
-            s.len() >= k,
-            "pack_a: row {i} has {} values, needs {k}",
-            s.len()
-        );
-        s
-    };
-    // SAFETY: AVX-512F and AVX512-BF16 checked by require(); every row
-    // holds k values (checked) and loads are masked to them; dst holds
-    // a_len(m, k) values (checked).
+    let checked = checked_lines(("pack_a", "row"), dst, a_len(m, k), k, row);
+    // SAFETY: AVX-512F and AVX512-BF16 checked (require); every line holds
+    // the values read (checked) and loads are masked to them; dst holds
+    // the tiles (checked).
     unsafe { x86::pack_a(m, k, factor, &checked, dst) }
 }
 
@@ -117,23 +129,8 @@ pub fn pack_a_scaled<'a>(
 /// # Panics
 /// As [`pack_a`].
 pub fn pack_b_rows<'a>(k: usize, n: usize, row: impl Fn(usize) -> &'a [f32], dst: &mut [u16]) {
-    require();
-    assert!(
-        dst.len() >= b_len(k, n),
-        "pack_b_rows: dst holds {} values, needs {}",
-        dst.len(),
-        b_len(k, n)
-    );
-    let checked = |i: usize| {
-        let s = row(i);
-        assert!(
-            s.len() >= n,
-            "pack_b_rows: row {i} has {} values, needs {n}",
-            s.len()
-        );
-        s
-    };
-    // SAFETY: as in pack_a_scaled, with b_len(k, n).
+    let checked = checked_lines(("pack_b_rows", "row"), dst, b_len(k, n), n, row);
+    // SAFETY: as in pack_a_scaled.
     unsafe { x86::pack_b_rows(k, n, &checked, dst) }
 }
 
@@ -144,23 +141,8 @@ pub fn pack_b_rows<'a>(k: usize, n: usize, row: impl Fn(usize) -> &'a [f32], dst
 /// # Panics
 /// As [`pack_a`] (a column shorter than `k`).
 pub fn pack_b_columns<'a>(k: usize, n: usize, col: impl Fn(usize) -> &'a [f32], dst: &mut [u16]) {
-    require();
-    assert!(
-        dst.len() >= b_len(k, n),
-        "pack_b_columns: dst holds {} values, needs {}",
-        dst.len(),
-        b_len(k, n)
-    );
-    let checked = |j: usize| {
-        let s = col(j);
-        assert!(
-            s.len() >= k,
-            "pack_b_columns: column {j} has {} values, needs {k}",
-            s.len()
-        );
-        s
-    };
-    // SAFETY: as in pack_a_scaled, with b_len(k, n).
+    let checked = checked_lines(("pack_b_columns", "column"), dst, b_len(k, n), k, col);
+    // SAFETY: as in pack_a_scaled.
     unsafe { x86::pack_b_columns(k, n, &checked, dst) }
 }
 

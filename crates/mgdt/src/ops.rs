@@ -572,6 +572,7 @@ unsafe fn attend_head_avx512(
 /// Per-thread packed operands of [`attend_head_tiles`]: queries, keys,
 /// weights and values as bf16 tiles, logits, outputs and weight sums in
 /// f32. Grows to the largest head job, then stays.
+#[cfg(target_arch = "x86_64")]
 #[derive(Default)]
 struct TileScratch {
     q: Vec<u16>,
@@ -583,11 +584,13 @@ struct TileScratch {
     totals: Vec<f32>,
 }
 
+#[cfg(target_arch = "x86_64")]
 thread_local! {
     static TILE_SCRATCH: std::cell::RefCell<TileScratch> =
         std::cell::RefCell::new(TileScratch::default());
 }
 
+#[cfg(target_arch = "x86_64")]
 fn grow<T: Default + Clone>(v: &mut Vec<T>, len: usize) {
     if v.len() < len {
         v.resize(len, T::default());

@@ -136,7 +136,7 @@ pub(crate) fn split<const P: usize>(v: f32) -> [u16; P] {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use x86::{configure_tiles, forward, pack_input, release_tiles};
+pub(crate) use x86::{configure_tiles, forward, pack_input, release_tiles, stage_with};
 
 /// A matmul's input: f32 rows, or A tiles already packed.
 pub(crate) enum Input<'a> {
@@ -429,6 +429,57 @@ mod x86 {
             // SAFETY: as in `forward`'s packing: disjoint parts, sizes
             // checked above, AVX-512F present where AMX is.
             unsafe { pack_part::<P>(xs.get(), m, k, part, dp.get()) };
+        });
+    }
+
+    /// Packs the `m x k` input whose row `i` `fill(i, row)` writes into
+    /// `P`-part A tiles at `dst`, one row tile at a time per thread: the
+    /// rows pass through a per-thread 16-row buffer (in L1/L2) instead of
+    /// an `m x k` f32 matrix.
+    pub(crate) fn stage_with<const P: usize>(
+        m: usize,
+        k: usize,
+        dst: &mut [u16],
+        pool: &Pool,
+        fill: &(dyn Fn(usize, &mut [f32]) + Sync),
+    ) {
+        assert!(dst.len() >= super::tile_values::<P>(m, k));
+        let (tiles, kblocks) = (div_ceil(m, 16), div_ceil(k, KB));
+        let mut scratch = pool.lock_scratch();
+        let buf = SendPtr::new(scratch.c.ensure(pool.threads() * 16 * k * 4) as *mut f32);
+        let dp = SendPtr::new(dst.as_mut_ptr());
+        let (next, slots) = (AtomicUsize::new(0), AtomicUsize::new(0));
+        pool.run_job(&|| {
+            let slot = slots.fetch_add(1, Ordering::Relaxed);
+            // SAFETY: each joining thread gets its own 16 rows of the
+            // buffer (a thread joins a job at most once: slot < threads).
+            let rows = unsafe { buf.get().add(slot * 16 * k) };
+            loop {
+                let t = next.fetch_add(1, Ordering::Relaxed);
+                if t >= tiles {
+                    break;
+                }
+                let n = (m - t * 16).min(16);
+                for r in 0..n {
+                    // SAFETY: row r of this thread's 16 rows.
+                    fill(t * 16 + r, unsafe {
+                        std::slice::from_raw_parts_mut(rows.add(r * k), k)
+                    });
+                }
+                // SAFETY: the n rows were just written (k floats each); row
+                // tile t of dst is written by this thread alone and holds
+                // kblocks * 512 * P values; AVX-512F is present where AMX is.
+                unsafe {
+                    pack_rows_avx512::<P>(
+                        rows,
+                        n,
+                        k,
+                        0,
+                        0..kblocks,
+                        dp.get().add(t * kblocks * 512 * P),
+                    )
+                };
+            }
         });
     }
 

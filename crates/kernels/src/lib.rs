@@ -451,6 +451,61 @@ impl PackedLinear {
         }
     }
 
+    /// As [`PackedLinear::stage`] of the `m` rows that `fill` writes:
+    /// `fill(i, row)` writes input row `i` (this layer's `k` values) into
+    /// `row`. Each thread lays out the rows it fills 16 at a time, so the
+    /// `m x k` f32 matrix is never written whole (the model's LayerNorms
+    /// feed their matmuls this way). The staged numbers are exactly those
+    /// of [`PackedLinear::stage`] on the same rows.
+    ///
+    /// `fill` runs on the pool's threads, each row once, in no fixed order.
+    ///
+    /// # Panics
+    /// When called from inside a job of `pool`; a panic of `fill` is
+    /// re-raised.
+    ///
+    /// ```
+    /// use mgdt_kernels::{Epilogue, PackedLinear, Pool, Precision, Staged};
+    /// let layer = PackedLinear::new(&[1.0, 2.0], None, 2, 1, Precision::Bf16);
+    /// let pool = Pool::new(2)?;
+    /// let mut x = Staged::default();
+    /// // Row i is [i, 1].
+    /// layer.stage_with(3, &mut x, &pool, &|i, row| row.copy_from_slice(&[i as f32, 1.0]));
+    /// let mut out = [0.0f32; 3];
+    /// layer.forward_from_staged(&x, &mut out, &pool, Epilogue::Store);
+    /// assert_eq!(out, [2.0, 3.0, 4.0]);
+    /// # Ok::<(), mgdt_kernels::KernelError>(())
+    /// ```
+    pub fn stage_with(
+        &self,
+        m: usize,
+        out: &mut Staged,
+        pool: &Pool,
+        fill: &(dyn Fn(usize, &mut [f32]) + Sync),
+    ) {
+        let k = self.k;
+        out.set(m, k, self.input_parts());
+        match out.parts {
+            0 => {
+                let rows = util::SendPtr::new(out.rows.as_mut_ptr());
+                pool.run(m.div_ceil(16), |t| {
+                    for i in t * 16..((t + 1) * 16).min(m) {
+                        // SAFETY: rows holds m * k values (set above) and
+                        // row i belongs to this part alone.
+                        fill(i, unsafe {
+                            std::slice::from_raw_parts_mut(rows.get().add(i * k), k)
+                        });
+                    }
+                });
+            }
+            #[cfg(target_arch = "x86_64")]
+            1 => amx::stage_with::<1>(m, k, out.tiles_mut(), pool, fill),
+            #[cfg(target_arch = "x86_64")]
+            3 => amx::stage_with::<3>(m, k, out.tiles_mut(), pool, fill),
+            p => unreachable!("no kernel packs {p} parts"),
+        }
+    }
+
     /// `epi(x @ w + b)` stored as the input of `next` (whose `k` must be
     /// this layer's `n`), so `next` skips packing it: where both layers
     /// run the same AMX kernel the finished blocks are rounded straight
@@ -505,6 +560,63 @@ impl PackedLinear {
         let mut rows = std::mem::take(&mut out.scratch);
         rows.resize(m * n, 0.0);
         self.forward_with(x, m, &mut rows, pool, epi);
+        next.stage(&rows, m, out, pool);
+        out.scratch = rows;
+    }
+
+    /// As [`PackedLinear::forward_staged`] on an input staged for this
+    /// layer ([`PackedLinear::stage`], [`PackedLinear::stage_with`]): the
+    /// model's MLP, whose input comes from a LayerNorm and whose hidden
+    /// layer goes to the down projection, writes no f32 matrix on AMX.
+    ///
+    /// # Panics
+    /// As [`PackedLinear::forward_staged`], and if `x` was staged for
+    /// another kernel or width.
+    pub fn forward_staged_from(
+        &self,
+        x: &Staged,
+        next: &PackedLinear,
+        out: &mut Staged,
+        pool: &Pool,
+        epi: Epilogue,
+    ) {
+        let (m, k, n) = (x.m, self.k, self.n);
+        assert!(
+            x.k == k && x.parts == self.input_parts(),
+            "PackedLinear::forward_staged_from: input staged as {} values x {} part(s), this layer reads {k} x {}",
+            x.k,
+            x.parts,
+            self.input_parts()
+        );
+        if x.parts == 0 {
+            return self.forward_staged(&x.rows[..m * k], m, next, out, pool, epi);
+        }
+        assert_eq!(
+            next.k, n,
+            "PackedLinear::forward_staged_from: the next layer reads {} values per row, this one writes {n}",
+            next.k
+        );
+        assert_ne!(
+            epi,
+            Epilogue::AddTo,
+            "PackedLinear::forward_staged_from cannot add to a residual"
+        );
+        let parts = next.input_parts();
+        if m > 0 && parts == self.input_parts() {
+            out.set(m, n, parts);
+            #[cfg(target_arch = "x86_64")]
+            self.amx(
+                Input::Tiles(x.tiles()),
+                m,
+                Output::Tiles(out.tiles_mut()),
+                pool,
+                epi,
+            );
+            return;
+        }
+        let mut rows = std::mem::take(&mut out.scratch);
+        rows.resize(m * n, 0.0);
+        self.forward_from_staged(x, &mut rows, pool, epi);
         next.stage(&rows, m, out, pool);
         out.scratch = rows;
     }

@@ -553,7 +553,8 @@ fn gelu_inplace_matches_f64_formula() {
 }
 
 /// A layer's output staged as the next layer's input
-/// (`forward_staged` -> `forward_from_staged`, and `stage`) gives the next
+/// (`forward_staged` -> `forward_from_staged`, `stage`, and `stage_with` ->
+/// `forward_staged_from`) gives the next
 /// layer bit for bit the numbers of the plain f32 path, for every kernel:
 /// odd row counts (padding rows of a tile), widths that are not multiples
 /// of 32 (padding columns of a k-block), several row blocks.
@@ -609,6 +610,25 @@ fn staged_inputs_equal_the_f32_path() {
                     .zip(&again)
                     .all(|(a, b)| a.to_bits() == b.to_bits());
                 assert!(same, "{kernel} m={m} n={n}: stage() input differs");
+
+                // The input staged row by row (stage_with), then the whole
+                // MLP from staged input to staged hidden layer.
+                let mut x_staged = mgdt_kernels::Staged::default();
+                up.stage_with(m, &mut x_staged, &pool, &|i, row| {
+                    row.copy_from_slice(&x[i * k..(i + 1) * k])
+                });
+                assert_eq!((x_staged.rows(), x_staged.width()), (m, k));
+                up.forward_staged_from(&x_staged, &down, &mut staged, &pool, epi);
+                let mut from = vec![f32::NAN; m * n2];
+                down.forward_from_staged(&staged, &mut from, &pool, Epilogue::Store);
+                let same = want
+                    .iter()
+                    .zip(&from)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(
+                    same,
+                    "{kernel} m={m} k={k} n={n} {epi:?}: stage_with + forward_staged_from differs"
+                );
             }
         }
     }

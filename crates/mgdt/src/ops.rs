@@ -153,6 +153,25 @@ unsafe fn layer_norm_rows_avx512(
     layer_norm_rows::<true>(x, scale, offset, out, lo, hi)
 }
 
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn layer_norm_row_avx512(x: &[f32], scale: &[f32], offset: &[f32], out: &mut [f32]) {
+    layer_norm_row::<true>(x, scale, offset, out)
+}
+
+/// LayerNorm of one row (`x.len() = scale.len()` values) into `out`, with
+/// the numbers of [`layer_norm`] (the same row function): for producers
+/// that lay out each row as it is made ([`mgdt_kernels::PackedLinear::stage_with`]).
+pub(crate) fn layer_norm_one(x: &[f32], scale: &[f32], offset: &[f32], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512() {
+        // SAFETY: the CPU has AVX-512F and FMA (checked).
+        unsafe { layer_norm_row_avx512(x, scale, offset, out) };
+        return;
+    }
+    layer_norm_row::<false>(x, scale, offset, out);
+}
+
 /// LayerNorm over rows of `x` (`[rows, d]`, `d = scale.len()`) into `out`.
 pub(crate) fn layer_norm(pool: &Pool, x: &[f32], scale: &[f32], offset: &[f32], out: &mut [f32]) {
     let d = scale.len();

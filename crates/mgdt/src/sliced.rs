@@ -23,8 +23,6 @@ use mgdt_kernels::Staged;
 pub(crate) struct Workspace {
     /// Residual stream `[rows, d]`.
     h: Vec<f32>,
-    /// LayerNorm output `[rows, d]`.
-    x: Vec<f32>,
     /// Queries `[rows, attn]`.
     q: Vec<f32>,
     /// Keys and values `[rows, 2 attn]`.
@@ -34,8 +32,9 @@ pub(crate) struct Workspace {
     /// MLP hidden layer `[rows, 4d]`, laid out as the down projection's
     /// input (bf16 tiles on AMX: the up projection writes no f32 copy).
     hidden: Staged,
-    /// The first LayerNorm's output laid out once for the query and
-    /// key-value matmuls (same kernel, same input).
+    /// A LayerNorm's output laid out as its matmuls' input: the first
+    /// one's for the query and key-value matmuls (same kernel, same
+    /// input), then the second one's for the MLP.
     x_staged: Staged,
     /// Patches and their projections (embedding).
     patches: (Vec<f32>, Vec<f32>),
@@ -133,7 +132,6 @@ impl MultiGameDecisionTransformer {
         let ws = &mut *guard;
         let masks: Vec<Arc<SegmentMask>> = segs.iter().map(|s| ws.mask(c, s)).collect();
         grow(&mut ws.h, m * d);
-        grow(&mut ws.x, m * d);
         grow(&mut ws.q, m * a);
         grow(&mut ws.kv, m * 2 * a);
         grow(&mut ws.attn, m * a);
@@ -193,14 +191,13 @@ impl MultiGameDecisionTransformer {
             let last = i + 1 == c.num_layers;
             let bf16 = kv_layer.precision() == mgdt_kernels::Precision::Bf16;
 
-            ops::layer_norm(
-                &pool,
-                &ws.h[..m * d],
-                &ln_1.scale_v,
-                &ln_1.offset_v,
-                &mut ws.x[..m * d],
-            );
-            kv_layer.stage(&ws.x[..m * d], m, &mut ws.x_staged, &pool);
+            // The first LayerNorm goes straight into the query and
+            // key-value matmuls' input layout, row tile by row tile.
+            let h_rows = &ws.h[..m * d];
+            kv_layer.stage_with(m, &mut ws.x_staged, &pool, &|i, row| {
+                let x = &h_rows[i * d..(i + 1) * d];
+                ops::layer_norm_one(x, &ln_1.scale_v, &ln_1.offset_v, row)
+            });
             kv_layer.forward_from_staged(&ws.x_staged, &mut ws.kv[..m * 2 * a], &pool, Store);
             for (s, seg) in segs.iter().enumerate() {
                 if !seg.keep_kv {
@@ -218,7 +215,14 @@ impl MultiGameDecisionTransformer {
             }
             // Queries: every row, or in the last block only the read rows.
             let q_rows = if last {
-                gather(&ws.x, &mut ws.x_out);
+                gather(&ws.h, &mut ws.h_out);
+                ops::layer_norm(
+                    &pool,
+                    &ws.h_out[..r * d],
+                    &ln_1.scale_v,
+                    &ln_1.offset_v,
+                    &mut ws.x_out[..r * d],
+                );
                 query.forward_rows(&ws.x_out[..r * d], r, &mut ws.q[..r * a])?;
                 r
             } else {
@@ -298,18 +302,18 @@ impl MultiGameDecisionTransformer {
             };
             debug_assert_eq!(rows, q_rows);
             linear.forward_rows_with(&ws.attn[..rows * a], rows, &mut h[..rows * d], AddTo)?;
-            ops::layer_norm(
-                &pool,
-                &h[..rows * d],
-                &ln_2.scale_v,
-                &ln_2.offset_v,
-                &mut ws.x[..rows * d],
-            );
             let (up, down) = (
                 up.packed().ok_or_else(|| missing("MLP layer"))?,
                 down.packed().ok_or_else(|| missing("MLP layer"))?,
             );
-            up.forward_staged(&ws.x[..rows * d], rows, down, &mut ws.hidden, &pool, Gelu);
+            // The second LayerNorm straight into the up projection's input
+            // layout (the first one's buffer: its matmuls are done).
+            let h_rows = &h[..rows * d];
+            up.stage_with(rows, &mut ws.x_staged, &pool, &|i, row| {
+                let x = &h_rows[i * d..(i + 1) * d];
+                ops::layer_norm_one(x, &ln_2.scale_v, &ln_2.offset_v, row)
+            });
+            up.forward_staged_from(&ws.x_staged, down, &mut ws.hidden, &pool, Gelu);
             down.forward_from_staged(&ws.hidden, &mut h[..rows * d], &pool, AddTo);
         }
         let ln_f = self.final_norm();

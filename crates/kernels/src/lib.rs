@@ -416,6 +416,34 @@ impl PackedLinear {
         }
     }
 
+    /// Panics unless `x` was staged for this layer's kernel and width
+    /// (`what`: the calling method, for the message).
+    fn check_staged(&self, x: &Staged, what: &str) {
+        assert!(
+            x.k == self.k && x.parts == self.input_parts(),
+            "PackedLinear::{what}: input staged as {} values x {} part(s), this layer reads {} x {}",
+            x.k,
+            x.parts,
+            self.k,
+            self.input_parts()
+        );
+    }
+
+    /// Panics unless `next` reads this layer's output width and `epi`
+    /// needs no f32 residual (a staged output has none).
+    fn check_next(&self, next: &PackedLinear, epi: Epilogue, what: &str) {
+        assert_eq!(
+            next.k, self.n,
+            "PackedLinear::{what}: the next layer reads {} values per row, this one writes {}",
+            next.k, self.n
+        );
+        assert_ne!(
+            epi,
+            Epilogue::AddTo,
+            "PackedLinear::{what} cannot add to a residual"
+        );
+    }
+
     /// bf16 parts per value of this layer's packed input (0: f32 rows).
     fn input_parts(&self) -> usize {
         match self.kernel {
@@ -534,16 +562,7 @@ impl PackedLinear {
             m * k,
             x.len()
         );
-        assert_eq!(
-            next.k, n,
-            "PackedLinear::forward_staged: the next layer reads {} values per row, this one writes {n}",
-            next.k
-        );
-        assert_ne!(
-            epi,
-            Epilogue::AddTo,
-            "PackedLinear::forward_staged cannot add to a residual"
-        );
+        self.check_next(next, epi, "forward_staged");
         let parts = next.input_parts();
         if m > 0 && parts > 0 && parts == self.input_parts() {
             out.set(m, n, parts);
@@ -581,26 +600,11 @@ impl PackedLinear {
         epi: Epilogue,
     ) {
         let (m, k, n) = (x.m, self.k, self.n);
-        assert!(
-            x.k == k && x.parts == self.input_parts(),
-            "PackedLinear::forward_staged_from: input staged as {} values x {} part(s), this layer reads {k} x {}",
-            x.k,
-            x.parts,
-            self.input_parts()
-        );
+        self.check_staged(x, "forward_staged_from");
         if x.parts == 0 {
             return self.forward_staged(&x.rows[..m * k], m, next, out, pool, epi);
         }
-        assert_eq!(
-            next.k, n,
-            "PackedLinear::forward_staged_from: the next layer reads {} values per row, this one writes {n}",
-            next.k
-        );
-        assert_ne!(
-            epi,
-            Epilogue::AddTo,
-            "PackedLinear::forward_staged_from cannot add to a residual"
-        );
+        self.check_next(next, epi, "forward_staged_from");
         let parts = next.input_parts();
         if m > 0 && parts == self.input_parts() {
             out.set(m, n, parts);
@@ -629,13 +633,7 @@ impl PackedLinear {
     /// or when called from inside a job of `pool`.
     pub fn forward_from_staged(&self, x: &Staged, out: &mut [f32], pool: &Pool, epi: Epilogue) {
         let (m, k, n) = (x.m, self.k, self.n);
-        assert!(
-            x.k == k && x.parts == self.input_parts(),
-            "PackedLinear::forward_from_staged: input staged as {} values x {} part(s), this layer reads {k} x {}",
-            x.k,
-            x.parts,
-            self.input_parts()
-        );
+        self.check_staged(x, "forward_from_staged");
         assert_eq!(
             out.len(),
             m * n,

@@ -552,6 +552,10 @@ fn gelu_inplace_matches_f64_formula() {
     }
 }
 
+fn same_bits(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
 /// A layer's output staged as the next layer's input
 /// (`forward_staged` -> `forward_from_staged`, `stage`, and `stage_with` ->
 /// `forward_staged_from`) gives the next
@@ -589,27 +593,22 @@ fn staged_inputs_equal_the_f32_path() {
                 let mut want = vec![0.0f32; m * n2];
                 down.forward(&hidden, m, &mut want, &pool);
 
+                // What the down projection computes from a staged input.
+                let down_of = |staged: &mgdt_kernels::Staged| {
+                    let mut out = vec![f32::NAN; m * n2];
+                    down.forward_from_staged(staged, &mut out, &pool, Epilogue::Store);
+                    out
+                };
+                let case = format!("{kernel} m={m} k={k} n={n} {epi:?}");
+
                 up.forward_staged(&x, m, &down, &mut staged, &pool, epi);
                 assert_eq!((staged.rows(), staged.width()), (m, n));
-                let mut got = vec![f32::NAN; m * n2];
-                down.forward_from_staged(&staged, &mut got, &pool, Epilogue::Store);
-                let same = want
-                    .iter()
-                    .zip(&got)
-                    .all(|(a, b)| a.to_bits() == b.to_bits());
-                assert!(
-                    same,
-                    "{kernel} m={m} k={k} n={n} {epi:?}: staged output differs"
-                );
+                let ok = same_bits(&want, &down_of(&staged));
+                assert!(ok, "{case}: staged output differs");
 
                 down.stage(&hidden, m, &mut staged, &pool);
-                let mut again = vec![f32::NAN; m * n2];
-                down.forward_from_staged(&staged, &mut again, &pool, Epilogue::Store);
-                let same = want
-                    .iter()
-                    .zip(&again)
-                    .all(|(a, b)| a.to_bits() == b.to_bits());
-                assert!(same, "{kernel} m={m} n={n}: stage() input differs");
+                let ok = same_bits(&want, &down_of(&staged));
+                assert!(ok, "{case}: stage() input differs");
 
                 // The input staged row by row (stage_with), then the whole
                 // MLP from staged input to staged hidden layer.
@@ -619,16 +618,8 @@ fn staged_inputs_equal_the_f32_path() {
                 });
                 assert_eq!((x_staged.rows(), x_staged.width()), (m, k));
                 up.forward_staged_from(&x_staged, &down, &mut staged, &pool, epi);
-                let mut from = vec![f32::NAN; m * n2];
-                down.forward_from_staged(&staged, &mut from, &pool, Epilogue::Store);
-                let same = want
-                    .iter()
-                    .zip(&from)
-                    .all(|(a, b)| a.to_bits() == b.to_bits());
-                assert!(
-                    same,
-                    "{kernel} m={m} k={k} n={n} {epi:?}: stage_with + forward_staged_from differs"
-                );
+                let ok = same_bits(&want, &down_of(&staged));
+                assert!(ok, "{case}: stage_with + forward_staged_from differs");
             }
         }
     }

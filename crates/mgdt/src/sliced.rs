@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use crate::config::Config;
 use crate::error::{Error, Result};
-use crate::model::{attention_allowed, grow, MultiGameDecisionTransformer, RowLayout};
+use crate::model::{attention_allowed, grow, LayerNorm, MultiGameDecisionTransformer, RowLayout};
 use crate::ops::{self, HeadJob, KeyRows, Rows, SegmentMask};
 use crate::policy::{offsets, Segment, SegmentOutput};
 use mgdt_kernels::Epilogue::{AddTo, Gelu, Store};
@@ -70,6 +70,18 @@ impl Workspace {
         }
     }
 
+    /// `ln` over the first `len` values of the read rows' residual
+    /// (`h_out`) into `x_out`.
+    fn norm_read_rows(&mut self, pool: &mgdt_kernels::Pool, len: usize, ln: &LayerNorm) {
+        ops::layer_norm(
+            pool,
+            &self.h_out[..len],
+            &ln.scale_v,
+            &ln.offset_v,
+            &mut self.x_out[..len],
+        );
+    }
+
     /// The mask of `seg`, computed on first use.
     fn mask(&mut self, c: &Config, seg: &Segment<'_>) -> Arc<SegmentMask> {
         let prefix = seg.prefix.map_or(&[][..], |p| p.slots());
@@ -103,6 +115,17 @@ fn segment_mask(c: &Config, seg: &Segment<'_>) -> SegmentMask {
         masked.push((0..end as u32).filter(|&j| !row[j as usize]).collect());
     }
     SegmentMask { len, masked }
+}
+
+/// The row producer of a LayerNorm over `h` (`[rows, d]`) for
+/// [`mgdt_kernels::PackedLinear::stage_with`]: row `i` normalised into `row`.
+fn layer_norm_rows<'a>(
+    h: &'a [f32],
+    d: usize,
+    scale: &'a [f32],
+    offset: &'a [f32],
+) -> impl Fn(usize, &mut [f32]) + Sync + 'a {
+    move |i, row| ops::layer_norm_one(&h[i * d..(i + 1) * d], scale, offset, row)
 }
 
 impl MultiGameDecisionTransformer {
@@ -193,11 +216,9 @@ impl MultiGameDecisionTransformer {
 
             // The first LayerNorm goes straight into the query and
             // key-value matmuls' input layout, row tile by row tile.
-            let h_rows = &ws.h[..m * d];
-            kv_layer.stage_with(m, &mut ws.x_staged, &pool, &|i, row| {
-                let x = &h_rows[i * d..(i + 1) * d];
-                ops::layer_norm_one(x, &ln_1.scale_v, &ln_1.offset_v, row)
-            });
+            let ln_1_rows = layer_norm_rows(&ws.h[..m * d], d, &ln_1.scale_v, &ln_1.offset_v);
+            kv_layer.stage_with(m, &mut ws.x_staged, &pool, &ln_1_rows);
+            drop(ln_1_rows);
             kv_layer.forward_from_staged(&ws.x_staged, &mut ws.kv[..m * 2 * a], &pool, Store);
             for (s, seg) in segs.iter().enumerate() {
                 if !seg.keep_kv {
@@ -216,13 +237,7 @@ impl MultiGameDecisionTransformer {
             // Queries: every row, or in the last block only the read rows.
             let q_rows = if last {
                 gather(&ws.h, &mut ws.h_out);
-                ops::layer_norm(
-                    &pool,
-                    &ws.h_out[..r * d],
-                    &ln_1.scale_v,
-                    &ln_1.offset_v,
-                    &mut ws.x_out[..r * d],
-                );
+                ws.norm_read_rows(&pool, r * d, ln_1);
                 query.forward_rows(&ws.x_out[..r * d], r, &mut ws.q[..r * a])?;
                 r
             } else {
@@ -308,22 +323,13 @@ impl MultiGameDecisionTransformer {
             );
             // The second LayerNorm straight into the up projection's input
             // layout (the first one's buffer: its matmuls are done).
-            let h_rows = &h[..rows * d];
-            up.stage_with(rows, &mut ws.x_staged, &pool, &|i, row| {
-                let x = &h_rows[i * d..(i + 1) * d];
-                ops::layer_norm_one(x, &ln_2.scale_v, &ln_2.offset_v, row)
-            });
+            let ln_2_rows = layer_norm_rows(&h[..rows * d], d, &ln_2.scale_v, &ln_2.offset_v);
+            up.stage_with(rows, &mut ws.x_staged, &pool, &ln_2_rows);
+            drop(ln_2_rows);
             up.forward_staged_from(&ws.x_staged, down, &mut ws.hidden, &pool, Gelu);
             down.forward_from_staged(&ws.hidden, &mut h[..rows * d], &pool, AddTo);
         }
-        let ln_f = self.final_norm();
-        ops::layer_norm(
-            &pool,
-            &ws.h_out[..r * d],
-            &ln_f.scale_v,
-            &ln_f.offset_v,
-            &mut ws.x_out[..r * d],
-        );
+        ws.norm_read_rows(&pool, r * d, self.final_norm());
         Ok(kv_out
             .into_iter()
             .enumerate()

@@ -576,11 +576,9 @@ impl PackedLinear {
             self.forward_with(x, m, &mut out.rows[..m * n], pool, epi);
             return;
         }
-        let mut rows = std::mem::take(&mut out.scratch);
-        rows.resize(m * n, 0.0);
-        self.forward_with(x, m, &mut rows, pool, epi);
-        next.stage(&rows, m, out, pool);
-        out.scratch = rows;
+        self.stage_via_rows(m, next, out, pool, |rows| {
+            self.forward_with(x, m, rows, pool, epi)
+        });
     }
 
     /// As [`PackedLinear::forward_staged`] on an input staged for this
@@ -618,9 +616,25 @@ impl PackedLinear {
             );
             return;
         }
+        self.stage_via_rows(m, next, out, pool, |rows| {
+            self.forward_from_staged(x, rows, pool, epi)
+        });
+    }
+
+    /// The staged forwards' route where `next` reads another layout:
+    /// `write` computes this layer's `m x n` output rows into `out`'s f32
+    /// scratch, then `next` stages them.
+    fn stage_via_rows(
+        &self,
+        m: usize,
+        next: &PackedLinear,
+        out: &mut Staged,
+        pool: &Pool,
+        write: impl FnOnce(&mut [f32]),
+    ) {
         let mut rows = std::mem::take(&mut out.scratch);
-        rows.resize(m * n, 0.0);
-        self.forward_from_staged(x, &mut rows, pool, epi);
+        rows.resize(m * self.n, 0.0);
+        write(&mut rows);
         next.stage(&rows, m, out, pool);
         out.scratch = rows;
     }

@@ -883,9 +883,9 @@ pub fn attention_allowed(c: &Config) -> Vec<bool> {
 }
 
 /// Grows `v` to at least `n` values (never shrinks: buffers are reused).
-pub(crate) fn grow(v: &mut Vec<f32>, n: usize) {
+pub(crate) fn grow<T: Clone + Default>(v: &mut Vec<T>, n: usize) {
     if v.len() < n {
-        v.resize(n, 0.0);
+        v.resize(n, T::default());
     }
 }
 

@@ -609,13 +609,6 @@ thread_local! {
         std::cell::RefCell::new(TileScratch::default());
 }
 
-#[cfg(target_arch = "x86_64")]
-fn grow<T: Default + Clone>(v: &mut Vec<T>, len: usize) {
-    if v.len() < len {
-        v.resize(len, T::default());
-    }
-}
-
 /// [`attend_head`] in fast mode on AMX tiles: queries, keys, the
 /// unnormalised softmax weights and values are rounded to bf16 (as fast
 /// mode's matmuls round their operands) and multiplied with f32
@@ -626,6 +619,7 @@ fn grow<T: Default + Clone>(v: &mut Vec<T>, len: usize) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn attend_head_tiles(key_size: usize, job: &HeadJob<'_>, ts: &mut TileScratch) {
+    use crate::model::grow;
     use mgdt_kernels::tiles;
     let (keys, values, mask, queries) = (job.keys, job.values, job.mask, job.queries.clone());
     let (nq, nk) = (queries.len(), keys.len());

@@ -310,7 +310,7 @@ impl MultiGameDecisionTransformer {
             // Out projection, residual, MLP, residual (only the read rows in
             // the last block).
             let (h, rows) = if last {
-                gather(&ws.h, &mut ws.h_out);
+                // h_out holds the read rows since the queries above.
                 (&mut ws.h_out, r)
             } else {
                 (&mut ws.h, m)

@@ -84,9 +84,10 @@ fn require() {
     );
 }
 
-/// u16 values of the A tiles of an `m x k` matrix.
+/// u16 values of the A tiles of an `m x k` matrix (the weight kernels'
+/// one-part input layout).
 pub fn a_len(m: usize, k: usize) -> usize {
-    m.div_ceil(TILE_ROWS) * k.div_ceil(TILE_K) * TILE
+    crate::amx::tile_values::<1>(m, k)
 }
 
 /// u16 values of the B tiles of a `k x n` matrix.

@@ -1,6 +1,7 @@
 """Checks of the NumPy reference for the `mtro` crate and of its committed fixture.
 
-- the committed fixture is exactly what the reference generates now;
+- the committed fixture is what the reference generates now (floats to
+  1e-11 relative: NumPy's last bits depend on the CPU);
 - the reference's exact notebook law agrees with the notebook's procedure
   (128 draws, keep the largest) by Monte Carlo;
 - a few identities of the formulas (hand-checkable) hold.
@@ -20,11 +21,48 @@ import mtro_ref  # noqa: E402
 FIXTURE = ROOT / "crates" / "mtro" / "tests" / "fixtures" / "mtro_ref.json"
 
 
+# NumPy's vectorised exp/log take different code paths on different CPUs
+# (AVX-512 vs AVX2), so a regenerated float can differ in its last bits:
+# seen 4e-13 relative on an AMD EPYC (AVX2) against a fixture written on a
+# Sapphire Rapids (AVX-512). The Rust tests compare against the fixture at
+# 1e-9 and looser, so 1e-11 relative still catches any real change.
+FIXTURE_REL_TOL = 1e-11
+
+
+def differences(committed, fresh, path=""):
+    """Paths where `fresh` is not `committed` (floats: beyond FIXTURE_REL_TOL)."""
+    if isinstance(committed, dict) and isinstance(fresh, dict):
+        if committed.keys() != fresh.keys():
+            return [f"{path}: keys {sorted(committed)} vs {sorted(fresh)}"]
+        return [d for k in committed for d in differences(committed[k], fresh[k], f"{path}.{k}")]
+    if isinstance(committed, list) and isinstance(fresh, list):
+        if len(committed) != len(fresh):
+            return [f"{path}: {len(committed)} vs {len(fresh)} entries"]
+        return [d for i, (a, b) in enumerate(zip(committed, fresh))
+                for d in differences(a, b, f"{path}[{i}]")]
+    floats = isinstance(committed, float) or isinstance(fresh, float)
+    if floats and not isinstance(committed, bool) and not isinstance(fresh, bool):
+        if abs(committed - fresh) <= FIXTURE_REL_TOL * max(abs(committed), abs(fresh)):
+            return []
+    elif committed == fresh and type(committed) is type(fresh):
+        return []
+    return [f"{path}: committed {committed!r}, fresh {fresh!r}"]
+
+
 def test_fixture_is_current():
     committed = json.loads(FIXTURE.read_text())
     fresh = json.loads(json.dumps(mtro_ref.generate(), separators=(",", ":")))
-    assert committed == fresh, "regenerate: python3 tools/reference/mtro_ref.py --out " + str(
-        FIXTURE.relative_to(ROOT))
+    diffs = differences(committed, fresh)
+    assert not diffs, "regenerate: python3 tools/reference/mtro_ref.py --out " + str(
+        FIXTURE.relative_to(ROOT)) + "\n" + "\n".join(diffs[:20])
+
+
+def test_fixture_comparison_can_fail():
+    assert differences({"a": [1.0, 2]}, {"a": [1.0 + 1e-14, 2]}) == []
+    assert differences({"a": [1.0, 2]}, {"a": [1.0 + 1e-9, 2]}) != []
+    assert differences({"a": [1.0, 2]}, {"a": [1.0, 3]}) != []
+    assert differences({"a": 1}, {"b": 1}) != []
+    assert differences([1.0], [1.0, 1.0]) != []
 
 
 def test_notebook_law_matches_monte_carlo():

@@ -168,6 +168,12 @@ fn gelu_slice(s: &mut [f32]) {
         unsafe { x86::gelu_slice(s) };
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu_features().avx2_fma {
+        // SAFETY: AVX2 and FMA checked just above.
+        unsafe { x86::avx2::gelu_slice(s) };
+        return;
+    }
     s.iter_mut().for_each(|x| *x = gelu_tanh(*x));
 }
 
@@ -179,6 +185,12 @@ pub(crate) fn epilogue_row(dst: &mut [f32], acc: &[f32], bias: &[f32], epi: Epil
     if crate::cpu_features().avx512f {
         // SAFETY: AVX-512F checked just above.
         unsafe { x86::epilogue_row(dst, acc, bias, epi) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu_features().avx2_fma {
+        // SAFETY: AVX2 and FMA checked just above.
+        unsafe { x86::avx2::epilogue_row(dst, acc, bias, epi) };
         return;
     }
     epilogue_row_scalar(dst, acc, bias, epi);
@@ -293,6 +305,123 @@ pub(crate) mod x86 {
         }
     }
 
+    /// The AVX2 + FMA versions (CPUs without AVX-512): the same operations
+    /// in the same order on 8 lanes, so the same bits again.
+    pub(crate) mod avx2 {
+        use super::super::*;
+        use std::arch::x86_64::*;
+
+        /// [`gelu_tanh`] on 8 lanes.
+        ///
+        /// # Safety
+        /// AVX2 and FMA present.
+        #[target_feature(enable = "avx2,fma")]
+        #[inline]
+        pub(crate) unsafe fn gelu8(x: __m256) -> __m256 {
+            let set = _mm256_set1_ps;
+            let t = _mm256_fmadd_ps(
+                _mm256_mul_ps(x, x),
+                set(SQRT_2_OVER_PI_C),
+                set(SQRT_2_OVER_PI),
+            );
+            let u = _mm256_mul_ps(x, t);
+            let uabs = _mm256_andnot_ps(set(-0.0), u);
+            // max(NaN, -87) is -87 here (maxps returns the second operand
+            // when one is NaN) as in f32::max.
+            let z = _mm256_max_ps(_mm256_mul_ps(set(-2.0), uabs), set(EXP_MIN));
+            let kf = _mm256_fmadd_ps(z, set(LOG2E), set(MAGIC));
+            let ki = _mm256_sub_epi32(
+                _mm256_castps_si256(kf),
+                _mm256_set1_epi32(MAGIC.to_bits() as i32),
+            );
+            let k = _mm256_sub_ps(kf, set(MAGIC));
+            let r = _mm256_fnmadd_ps(k, set(LN2_LO), _mm256_fnmadd_ps(k, set(LN2_HI), z));
+            let h = |c: f32, acc: __m256| _mm256_fmadd_ps(r, acc, set(c));
+            let p = _mm256_fmadd_ps(r, set(P7), set(P6));
+            let p = h(P5, p);
+            let p = h(P4, p);
+            let p = h(P3, p);
+            let p = h(P2, p);
+            let p = h(1.0, p);
+            let p = h(1.0, p);
+            let scale = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(
+                ki,
+                _mm256_set1_epi32(127),
+            )));
+            let one = set(1.0);
+            let e = _mm256_mul_ps(p, scale);
+            // NaN < 0 is false, as in the scalar comparison.
+            let neg = _mm256_cmp_ps::<_CMP_LT_OQ>(u, _mm256_setzero_ps());
+            let w = _mm256_blendv_ps(one, e, neg);
+            _mm256_div_ps(_mm256_mul_ps(x, w), _mm256_add_ps(one, e))
+        }
+
+        /// [`super::super::gelu_slice`] 8 lanes at a time (scalar tail: the
+        /// same bits).
+        ///
+        /// # Safety
+        /// AVX2 and FMA present.
+        #[target_feature(enable = "avx2,fma")]
+        pub(crate) unsafe fn gelu_slice(s: &mut [f32]) {
+            let mut chunks = s.chunks_exact_mut(8);
+            for c in &mut chunks {
+                let p = c.as_mut_ptr();
+                _mm256_storeu_ps(p, gelu8(_mm256_loadu_ps(p)));
+            }
+            for x in chunks.into_remainder() {
+                *x = gelu_tanh_fused(*x);
+            }
+        }
+
+        /// [`super::super::epilogue_row`] 8 lanes at a time.
+        ///
+        /// # Safety
+        /// AVX2 and FMA present.
+        #[target_feature(enable = "avx2,fma")]
+        pub(crate) unsafe fn epilogue_row(
+            dst: &mut [f32],
+            acc: &[f32],
+            bias: &[f32],
+            epi: Epilogue,
+        ) {
+            let len = dst.len().min(acc.len()).min(bias.len());
+            let (d, a, b) = (dst.as_mut_ptr(), acc.as_ptr(), bias.as_ptr());
+            let mut i = 0;
+            while i + 8 <= len {
+                let s = _mm256_add_ps(_mm256_loadu_ps(a.add(i)), _mm256_loadu_ps(b.add(i)));
+                _mm256_storeu_ps(d.add(i), apply(epi, s, d.add(i)));
+                i += 8;
+            }
+            epilogue_row_fma(&mut dst[i..len], &acc[i..len], &bias[i..len], epi);
+        }
+
+        /// The value to store for the finished sum `s` (bias included) whose
+        /// destination is `d`.
+        ///
+        /// # Safety
+        /// AVX2 and FMA present; `d` holds 8 floats (read for AddTo).
+        #[target_feature(enable = "avx2,fma")]
+        #[inline]
+        pub(crate) unsafe fn apply(epi: Epilogue, s: __m256, d: *const f32) -> __m256 {
+            match epi {
+                Epilogue::Store => s,
+                Epilogue::Gelu => gelu8(s),
+                Epilogue::AddTo => _mm256_add_ps(_mm256_loadu_ps(d), s),
+            }
+        }
+
+        /// The scalar epilogue with [`gelu_tanh_fused`] inlined (FMA).
+        #[target_feature(enable = "avx2,fma")]
+        fn epilogue_row_fma(dst: &mut [f32], acc: &[f32], bias: &[f32], epi: Epilogue) {
+            let it = dst.iter_mut().zip(acc).zip(bias);
+            match epi {
+                Epilogue::Store => it.for_each(|((d, &a), &b)| *d = a + b),
+                Epilogue::Gelu => it.for_each(|((d, &a), &b)| *d = gelu_tanh_fused(a + b)),
+                Epilogue::AddTo => it.for_each(|((d, &a), &b)| *d += a + b),
+            }
+        }
+    }
+
     /// The value to store for the finished sum `s` (bias included) whose
     /// destination is `d` (lanes `m`).
     ///
@@ -389,6 +518,52 @@ mod tests {
                 "gelu({x:e}): vector {g:e} vs scalar {w:e}"
             );
         }
+    }
+
+    /// The AVX2 build too, wherever the CPU has it (also on AVX-512 CPUs,
+    /// whose dispatch never picks it).
+    #[test]
+    fn avx2_and_scalar_agree_bitwise() {
+        #[cfg(target_arch = "x86_64")]
+        if crate::cpu_features().avx2_fma {
+            let mut v: Vec<f32> = (0..100_003).map(|i| (i as f32 - 50_000.0) * 7e-4).collect();
+            v.extend([
+                0.0,
+                -0.0,
+                1e-40,
+                -1e-40,
+                1e4,
+                -1e4,
+                3e13,
+                -3e13,
+                f32::MAX,
+                f32::MIN,
+            ]);
+            v.extend([f32::INFINITY, f32::NEG_INFINITY, f32::NAN]);
+            let want: Vec<f32> = v.iter().map(|&x| gelu_tanh(x)).collect();
+            let mut got = v.clone();
+            // SAFETY: AVX2 and FMA checked above.
+            unsafe { x86::avx2::gelu_slice(&mut got) };
+            for ((x, g), w) in v.iter().zip(&got).zip(&want) {
+                assert!(
+                    g.to_bits() == w.to_bits() || (g.is_nan() && w.is_nan()),
+                    "gelu({x:e}): avx2 {g:e} vs scalar {w:e}"
+                );
+            }
+            let n = 29;
+            let acc: Vec<f32> = (0..n).map(|i| (i as f32 - 14.0) * 0.41).collect();
+            let bias: Vec<f32> = (0..n).map(|i| (i as f32) * 0.013 - 0.2).collect();
+            for epi in [Epilogue::Store, Epilogue::Gelu, Epilogue::AddTo] {
+                let mut a: Vec<f32> = (0..n).map(|i| 1e3 + i as f32).collect();
+                let mut b = a.clone();
+                // SAFETY: as above.
+                unsafe { x86::avx2::epilogue_row(&mut a, &acc, &bias, epi) };
+                epilogue_row_scalar(&mut b, &acc, &bias, epi);
+                assert_eq!(a, b, "{epi:?}");
+            }
+            return;
+        }
+        eprintln!("SKIPPED avx2 GELU: the CPU has no AVX2 + FMA");
     }
 
     #[test]

@@ -37,9 +37,11 @@
 //! `((b + S_0) + S_1) + ...` of K-block FMA chains `S_i`, so results are
 //! identical for every thread count.
 
+#[cfg(target_arch = "x86_64")]
 use crate::bf16::round_to_bf16;
 #[cfg(target_arch = "x86_64")]
 use crate::pool::wait_until;
+#[cfg(target_arch = "x86_64")]
 use crate::scratch::AVec;
 #[cfg(target_arch = "x86_64")]
 use crate::util::{div_ceil, SendPtr};
@@ -65,24 +67,6 @@ const MAX_GROUP: usize = 16;
 /// next.
 #[cfg(target_arch = "x86_64")]
 const A_RESIDENT: usize = 1 << 20;
-
-/// Packs `w` (`[k, n]` row-major) into `[panel][k][NR]`, optionally rounding
-/// every weight to bf16 first.
-pub(crate) fn pack_weights(w: &[f32], k: usize, n: usize, round: bool) -> AVec<f32> {
-    let panels = n.div_ceil(NR);
-    let mut packed = AVec::<f32>::zeroed(panels * k * NR);
-    let dst = packed.as_mut_slice();
-    for p in 0..k {
-        let row = &w[p * n..(p + 1) * n];
-        for (jp, cols) in row.chunks(NR).enumerate() {
-            let base = (jp * k + p) * NR;
-            for (d, &v) in dst[base..base + cols.len()].iter_mut().zip(cols) {
-                *d = if round { round_to_bf16(v) } else { v };
-            }
-        }
-    }
-    packed
-}
 
 /// Computes `out = x @ w + bias` with the packed weights on the pool.
 /// `bias` is padded to a multiple of `NR`; `round` rounds activations to bf16

@@ -13,6 +13,8 @@ use crate::{Kernel, Precision};
 /// has AMX, because tiles are unusable without it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct CpuFeatures {
+    /// AVX2 and FMA, usable (the OS saves ymm state).
+    pub avx2_fma: bool,
     /// AVX-512 Foundation, usable (the OS saves zmm state).
     pub avx512f: bool,
     /// AVX512-BF16 (`vdpbf16ps`), reported for information: no kernel needs it,
@@ -42,6 +44,13 @@ impl CpuFeatures {
     pub fn supports(&self, kernel: Kernel) -> Result<(), &'static str> {
         match kernel {
             Kernel::F32Portable | Kernel::Bf16Portable => Ok(()),
+            Kernel::F32Avx2 | Kernel::Bf16Avx2 => {
+                if self.avx2_fma {
+                    Ok(())
+                } else {
+                    Err("the CPU (or the OS) does not provide AVX2 and FMA")
+                }
+            }
             Kernel::F32Avx512 | Kernel::Bf16Avx512 => {
                 if self.avx512f {
                     Ok(())
@@ -70,7 +79,8 @@ impl fmt::Display for CpuFeatures {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "avx512f={} avx512_bf16={} amx_bf16={} amx_permitted={}; f32 -> {}, bf16 -> {}",
+            "avx2_fma={} avx512f={} avx512_bf16={} amx_bf16={} amx_permitted={}; f32 -> {}, bf16 -> {}",
+            self.avx2_fma,
             self.avx512f,
             self.avx512_bf16,
             self.amx_bf16,
@@ -95,7 +105,7 @@ pub fn cpu_features() -> CpuFeatures {
 }
 
 fn detect() -> CpuFeatures {
-    let (avx512f, avx512_bf16, amx_bf16) = detect_isa();
+    let (avx2_fma, avx512f, avx512_bf16, amx_bf16) = detect_isa();
     let amx_permitted = amx_bf16 && request_amx_permission();
     // Splitting f32 into bf16 parts makes AMX beat the FMA units even at
     // six tile products per k (`cargo bench -p mgdt-kernels`: 1.66x at
@@ -104,6 +114,8 @@ fn detect() -> CpuFeatures {
         Kernel::F32AmxSplit
     } else if avx512f {
         Kernel::F32Avx512
+    } else if avx2_fma {
+        Kernel::F32Avx2
     } else {
         Kernel::F32Portable
     };
@@ -111,10 +123,13 @@ fn detect() -> CpuFeatures {
         Kernel::Bf16Amx
     } else if avx512f {
         Kernel::Bf16Avx512
+    } else if avx2_fma {
+        Kernel::Bf16Avx2
     } else {
         Kernel::Bf16Portable
     };
     CpuFeatures {
+        avx2_fma,
         avx512f,
         avx512_bf16,
         amx_bf16,
@@ -125,8 +140,9 @@ fn detect() -> CpuFeatures {
 }
 
 #[cfg(target_arch = "x86_64")]
-fn detect_isa() -> (bool, bool, bool) {
+fn detect_isa() -> (bool, bool, bool, bool) {
     use std::arch::x86_64::__cpuid_count;
+    let avx2_fma = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
     let avx512f = std::is_x86_feature_detected!("avx512f");
     let avx512_bf16 = avx512f && std::is_x86_feature_detected!("avx512bf16");
     // CPUID leaf 7 subleaf 0, EDX: bit 22 AMX-BF16, bit 24 AMX-TILE. Read
@@ -138,12 +154,12 @@ fn detect_isa() -> (bool, bool, bool) {
     } else {
         false
     };
-    (avx512f, avx512_bf16, amx)
+    (avx2_fma, avx512f, avx512_bf16, amx)
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-fn detect_isa() -> (bool, bool, bool) {
-    (false, false, false)
+fn detect_isa() -> (bool, bool, bool, bool) {
+    (false, false, false, false)
 }
 
 /// Asks Linux for the AMX tile-data state component; without it the first

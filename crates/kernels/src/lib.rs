@@ -20,12 +20,14 @@
 //!
 //! Kernels: [`Precision::F32`] (exact mode) runs AMX on operands split
 //! into three bf16 parts ([`Kernel::F32AmxSplit`], f32 accuracy) where the
-//! CPU has AMX, else an AVX-512 kernel where it has AVX-512F, else the
-//! portable `gemm` crate. [`Precision::Bf16`]
+//! CPU has AMX, else an AVX-512 kernel where it has AVX-512F, else an AVX2 +
+//! FMA kernel where it has those, else the portable `gemm` crate.
+//! [`Precision::Bf16`]
 //! (fast mode: weights and activations rounded to bf16, f32 accumulation)
 //! runs AMX `tdpbf16ps` where the CPU has AMX (and AVX-512F) and Linux
-//! grants the tile state, else computes in f32 on the bf16-rounded numbers (AVX-512 or
-//! portable), which gives AMX's numbers up to f32 summation order.
+//! grants the tile state, else computes in f32 on the bf16-rounded numbers
+//! (AVX-512, AVX2 or portable), which gives AMX's numbers up to f32
+//! summation order.
 //!
 //! ```
 //! use mgdt_kernels::{PackedLinear, Pool, Precision};
@@ -41,6 +43,7 @@
 
 mod activation;
 mod amx;
+mod avx2;
 mod avx512;
 mod bf16;
 mod cpu;
@@ -87,6 +90,9 @@ impl fmt::Display for Precision {
 pub enum Kernel {
     /// f32, AVX-512F 12 x 32 register-blocked kernel.
     F32Avx512,
+    /// f32, AVX2 + FMA 6 x 16 register-blocked kernel (x86-64 CPUs without
+    /// AVX-512).
+    F32Avx2,
     /// f32, the `gemm` crate (AVX2/FMA, NEON or scalar, chosen by `gemm`).
     F32Portable,
     /// f32 on AMX: every weight and activation split into three bf16 parts
@@ -105,26 +111,35 @@ pub enum Kernel {
     /// bf16-rounded weights and activations, multiplied by the AVX-512 f32
     /// kernel (weights stored widened to f32).
     Bf16Avx512,
+    /// bf16-rounded weights and activations, multiplied by the AVX2 f32
+    /// kernel (weights stored widened to f32).
+    Bf16Avx2,
     /// bf16-rounded weights and activations, multiplied by `gemm` in f32.
     Bf16Portable,
 }
 
 impl Kernel {
     /// Every kernel, in order of preference within each precision.
-    pub const ALL: [Kernel; 6] = [
-        Kernel::F32Avx512,
-        Kernel::F32Portable,
+    pub const ALL: [Kernel; 8] = [
         Kernel::F32AmxSplit,
+        Kernel::F32Avx512,
+        Kernel::F32Avx2,
+        Kernel::F32Portable,
         Kernel::Bf16Amx,
         Kernel::Bf16Avx512,
+        Kernel::Bf16Avx2,
         Kernel::Bf16Portable,
     ];
 
     /// The precision this kernel computes in.
     pub fn precision(self) -> Precision {
         match self {
-            Kernel::F32Avx512 | Kernel::F32Portable | Kernel::F32AmxSplit => Precision::F32,
-            Kernel::Bf16Amx | Kernel::Bf16Avx512 | Kernel::Bf16Portable => Precision::Bf16,
+            Kernel::F32Avx512 | Kernel::F32Avx2 | Kernel::F32Portable | Kernel::F32AmxSplit => {
+                Precision::F32
+            }
+            Kernel::Bf16Amx | Kernel::Bf16Avx512 | Kernel::Bf16Avx2 | Kernel::Bf16Portable => {
+                Precision::Bf16
+            }
         }
     }
 
@@ -132,10 +147,12 @@ impl Kernel {
     pub fn name(self) -> &'static str {
         match self {
             Kernel::F32Avx512 => "f32-avx512",
+            Kernel::F32Avx2 => "f32-avx2",
             Kernel::F32Portable => "f32-portable",
             Kernel::F32AmxSplit => "f32-amx-split",
             Kernel::Bf16Amx => "bf16-amx",
             Kernel::Bf16Avx512 => "bf16-avx512",
+            Kernel::Bf16Avx2 => "bf16-avx2",
             Kernel::Bf16Portable => "bf16-portable",
         }
     }
@@ -190,6 +207,8 @@ pub enum KernelError {
 enum Weights {
     /// `[panel][k][32]` f32 (rounded to bf16 values for `Bf16Avx512`).
     Avx512(AVec<f32>),
+    /// `[panel][k][16]` f32 (rounded to bf16 values for `Bf16Avx2`).
+    Avx2(AVec<f32>),
     /// `[k, n]` row-major f32 (rounded for `Bf16Portable`).
     RowMajor(Vec<f32>),
     /// AMX B-tile layout, bf16 bits (three parts per weight for
@@ -281,8 +300,10 @@ impl PackedLinear {
         }
         // The bias stays f32 in every precision: it is added, not multiplied.
         let weights = match kernel {
-            Kernel::F32Avx512 => Weights::Avx512(avx512::pack_weights(w, k, n, false)),
-            Kernel::Bf16Avx512 => Weights::Avx512(avx512::pack_weights(w, k, n, true)),
+            Kernel::F32Avx512 => Weights::Avx512(util::pack_panels(w, k, n, avx512::NR, false)),
+            Kernel::Bf16Avx512 => Weights::Avx512(util::pack_panels(w, k, n, avx512::NR, true)),
+            Kernel::F32Avx2 => Weights::Avx2(util::pack_panels(w, k, n, avx2::NR, false)),
+            Kernel::Bf16Avx2 => Weights::Avx2(util::pack_panels(w, k, n, avx2::NR, true)),
             Kernel::F32Portable => Weights::RowMajor(w.to_vec()),
             Kernel::Bf16Portable => {
                 Weights::RowMajor(w.iter().map(|&v| round_to_bf16(v)).collect())
@@ -323,7 +344,7 @@ impl PackedLinear {
     /// Bytes held by the packed weights (padding included).
     pub fn weight_bytes(&self) -> usize {
         match &self.weights {
-            Weights::Avx512(v) => v.len() * 4,
+            Weights::Avx512(v) | Weights::Avx2(v) => v.len() * 4,
             Weights::RowMajor(v) => v.len() * 4,
             Weights::Amx(v) => v.len() * 2,
         }
@@ -387,6 +408,11 @@ impl PackedLinear {
             (Weights::Avx512(p), kernel) => {
                 let round = kernel == Kernel::Bf16Avx512;
                 avx512::forward(p, &self.bias, k, n, x, m, out, pool, round, epi)
+            }
+            #[cfg(target_arch = "x86_64")]
+            (Weights::Avx2(p), kernel) => {
+                let round = kernel == Kernel::Bf16Avx2;
+                avx2::forward(p, &self.bias, k, n, x, m, out, pool, round, epi)
             }
             #[cfg(target_arch = "x86_64")]
             (Weights::Amx(_), _) => self.amx(Input::Rows(x), m, Output::Rows(out), pool, epi),

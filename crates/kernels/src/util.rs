@@ -25,3 +25,32 @@ impl<T> SendPtr<T> {
 pub(crate) fn div_ceil(a: usize, b: usize) -> usize {
     a.div_ceil(b)
 }
+
+/// Packs `w` (`[k, n]` row-major) into column panels `[panel][k][nr]`
+/// (zero padded past `n`) for the FMA kernels, optionally rounding every
+/// weight to bf16 first.
+pub(crate) fn pack_panels(
+    w: &[f32],
+    k: usize,
+    n: usize,
+    nr: usize,
+    round: bool,
+) -> crate::scratch::AVec<f32> {
+    let panels = n.div_ceil(nr);
+    let mut packed = crate::scratch::AVec::<f32>::zeroed(panels * k * nr);
+    let dst = packed.as_mut_slice();
+    for p in 0..k {
+        let row = &w[p * n..(p + 1) * n];
+        for (jp, cols) in row.chunks(nr).enumerate() {
+            let base = (jp * k + p) * nr;
+            for (d, &v) in dst[base..base + cols.len()].iter_mut().zip(cols) {
+                *d = if round {
+                    crate::bf16::round_to_bf16(v)
+                } else {
+                    v
+                };
+            }
+        }
+    }
+    packed
+}

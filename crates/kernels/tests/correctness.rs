@@ -207,6 +207,26 @@ fn bf16_avx512_matches_f64_reference_of_rounded_data() {
 }
 
 #[test]
+fn f32_avx2_matches_f64_reference() {
+    if !check_kernel(Kernel::F32Avx2) {
+        eprintln!(
+            "SKIPPED f32 AVX2 test: this CPU has no AVX2 + FMA ({})",
+            cpu_features()
+        );
+    }
+}
+
+#[test]
+fn bf16_avx2_matches_f64_reference_of_rounded_data() {
+    if !check_kernel(Kernel::Bf16Avx2) {
+        eprintln!(
+            "SKIPPED bf16 AVX2 test: this CPU has no AVX2 + FMA ({})",
+            cpu_features()
+        );
+    }
+}
+
+#[test]
 fn f32_amx_split_matches_f64_reference() {
     if !check_kernel(Kernel::F32AmxSplit) {
         eprintln!(
@@ -268,6 +288,8 @@ fn default_kernels_are_the_best_available() {
         Kernel::F32AmxSplit
     } else if f.avx512f {
         Kernel::F32Avx512
+    } else if f.avx2_fma {
+        Kernel::F32Avx2
     } else {
         Kernel::F32Portable
     };
@@ -276,6 +298,8 @@ fn default_kernels_are_the_best_available() {
         Kernel::Bf16Amx
     } else if f.avx512f {
         Kernel::Bf16Avx512
+    } else if f.avx2_fma {
+        Kernel::Bf16Avx2
     } else {
         Kernel::Bf16Portable
     };

@@ -6,11 +6,12 @@
 //! thread pool, which competed with the kernel pool for the 2 cores; they
 //! were ~40% of the fast step. Each function here is one pass over its rows.
 //!
-//! Every loop is written once, `#[inline(always)]`, and instantiated twice:
-//! inside a `#[target_feature(enable = "avx512f,fma")]` wrapper (chosen at run
-//! time where the CPU has it) and plain. Both do the same IEEE operations in
-//! the same order, except that the AVX-512 build fuses `a + b * c` into one
-//! FMA; within one machine results never depend on the thread count.
+//! Every loop is written once, `#[inline(always)]`, and instantiated three
+//! times: inside a `#[target_feature(enable = "avx512f,fma")]` wrapper, inside
+//! an `"avx2,fma"` one (each chosen at run time where the CPU has it, see
+//! [`Build`]) and plain. All do the same IEEE operations in the same order,
+//! except that the two x86 builds fuse `a + b * c` into one FMA; within one
+//! machine results never depend on the thread count.
 
 use mgdt_kernels::{exp_nonpositive, Pool};
 
@@ -33,14 +34,26 @@ impl SyncPtr {
     }
 }
 
-fn has_avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+/// Which instantiation of the loops this CPU runs.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Build {
+    /// AVX-512F and FMA: the hand-vectorised attention helpers too.
+    Avx512,
+    /// AVX2 and FMA (x86-64 CPUs without AVX-512): the portable loops,
+    /// auto-vectorised on 8 lanes, multiply-adds fused.
+    Avx2,
+    /// Anything else: the portable loops, unfused.
+    Portable,
+}
+
+fn build() -> Build {
+    let f = mgdt_kernels::cpu_features();
+    if f.avx512f && f.avx2_fma {
+        Build::Avx512
+    } else if f.avx2_fma {
+        Build::Avx2
+    } else {
+        Build::Portable
     }
 }
 
@@ -159,15 +172,36 @@ unsafe fn layer_norm_row_avx512(x: &[f32], scale: &[f32], offset: &[f32], out: &
     layer_norm_row::<true>(x, scale, offset, out)
 }
 
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn layer_norm_rows_avx2(
+    x: &[f32],
+    scale: &[f32],
+    offset: &[f32],
+    out: &mut [f32],
+    lo: usize,
+    hi: usize,
+) {
+    layer_norm_rows::<true>(x, scale, offset, out, lo, hi)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn layer_norm_row_avx2(x: &[f32], scale: &[f32], offset: &[f32], out: &mut [f32]) {
+    layer_norm_row::<true>(x, scale, offset, out)
+}
+
 /// LayerNorm of one row (`x.len() = scale.len()` values) into `out`, with
 /// the numbers of [`layer_norm`] (the same row function): for producers
 /// that lay out each row as it is made ([`mgdt_kernels::PackedLinear::stage_with`]).
 pub(crate) fn layer_norm_one(x: &[f32], scale: &[f32], offset: &[f32], out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if has_avx512() {
+    match build() {
         // SAFETY: the CPU has AVX-512F and FMA (checked).
-        unsafe { layer_norm_row_avx512(x, scale, offset, out) };
-        return;
+        Build::Avx512 => return unsafe { layer_norm_row_avx512(x, scale, offset, out) },
+        // SAFETY: the CPU has AVX2 and FMA (checked).
+        Build::Avx2 => return unsafe { layer_norm_row_avx2(x, scale, offset, out) },
+        Build::Portable => {}
     }
     layer_norm_row::<false>(x, scale, offset, out);
 }
@@ -177,18 +211,22 @@ pub(crate) fn layer_norm(pool: &Pool, x: &[f32], scale: &[f32], offset: &[f32], 
     let d = scale.len();
     assert_eq!(x.len(), out.len(), "layer_norm: input and output sizes");
     let rows = x.len() / d;
-    let fast = has_avx512();
+    let isa = build();
     let outp = SyncPtr::new(out);
     par_chunks(pool, rows, 16, |lo, hi| {
         // SAFETY: rows lo..hi of `out` belong to this chunk alone.
         let out = unsafe { std::slice::from_raw_parts_mut(outp.at(lo * d), (hi - lo) * d) };
         #[cfg(target_arch = "x86_64")]
-        if fast {
+        match isa {
             // SAFETY: the CPU has AVX-512F and FMA (checked above).
-            unsafe { layer_norm_rows_avx512(x, scale, offset, out, lo, hi) };
-            return;
+            Build::Avx512 => {
+                return unsafe { layer_norm_rows_avx512(x, scale, offset, out, lo, hi) }
+            }
+            // SAFETY: the CPU has AVX2 and FMA (checked above).
+            Build::Avx2 => return unsafe { layer_norm_rows_avx2(x, scale, offset, out, lo, hi) },
+            Build::Portable => {}
         }
-        let _ = fast;
+        let _ = isa;
         layer_norm_rows::<false>(x, scale, offset, out, lo, hi);
     });
 }
@@ -258,12 +296,13 @@ thread_local! {
 /// sqrt(key_size))) v`.
 ///
 /// The `n`-th query's values and output are at `job.q` and `job.out` row `n`.
-/// `KS` is the key size when known at compile time (64, the released
-/// model's), so the head's vectors live in registers; 0 means "read
-/// `key_size`". `ACC` (`KS`, or [`MAX_KS`] with `KS = 0`) sizes the
-/// accumulators.
+/// `FMA` fuses the multiply-adds; `AVX512` uses the hand-vectorised
+/// AVX-512 helpers (with `FMA`). `KS` is the key size when known at compile
+/// time (64, the released model's), so the head's vectors live in
+/// registers; 0 means "read `key_size`". `ACC` (`KS`, or [`MAX_KS`] with
+/// `KS = 0`) sizes the accumulators.
 #[inline(always)]
-unsafe fn attend_head<const FMA: bool, const KS: usize, const ACC: usize>(
+unsafe fn attend_head<const FMA: bool, const AVX512: bool, const KS: usize, const ACC: usize>(
     key_size: usize,
     job: &HeadJob<'_>,
     kt: &mut Vec<f32>,
@@ -284,7 +323,7 @@ unsafe fn attend_head<const FMA: bool, const KS: usize, const ACC: usize>(
     // Keys transposed, `[key_size][nkp]` (zero past `nk`), so the logits of
     // 16 keys are one vector accumulated over the head's dimensions.
     #[cfg(target_arch = "x86_64")]
-    let transposed = FMA && key_size % LANES == 0;
+    let transposed = AVX512 && key_size % LANES == 0;
     #[cfg(not(target_arch = "x86_64"))]
     let transposed = false;
     if transposed {
@@ -316,7 +355,7 @@ unsafe fn attend_head<const FMA: bool, const KS: usize, const ACC: usize>(
         });
         // Logits of 16 keys per vector, for QB queries at once.
         #[cfg(target_arch = "x86_64")]
-        if FMA && key_size % LANES == 0 {
+        if AVX512 && key_size % LANES == 0 {
             let qp: [*const f32; QB] = std::array::from_fn(|b| qs[b].as_ptr());
             x86::logits(kt.as_ptr(), nkp, lenp, &qp, key_size, scale, s.as_mut_ptr());
         } else {
@@ -335,7 +374,7 @@ unsafe fn attend_head<const FMA: bool, const KS: usize, const ACC: usize>(
         // Weighted values, QB queries per value row.
         let mut acc = [[0f32; ACC]; QB];
         #[cfg(target_arch = "x86_64")]
-        let vectorised = FMA && key_size % LANES == 0;
+        let vectorised = AVX512 && key_size % LANES == 0;
         #[cfg(not(target_arch = "x86_64"))]
         let vectorised = false;
         if vectorised {
@@ -582,9 +621,24 @@ unsafe fn attend_head_avx512(
     s: &mut Vec<f32>,
 ) {
     if key_size == 64 {
-        attend_head::<true, 64, 64>(key_size, job, kt, s)
+        attend_head::<true, true, 64, 64>(key_size, job, kt, s)
     } else {
-        attend_head::<true, 0, MAX_KS>(key_size, job, kt, s)
+        attend_head::<true, true, 0, MAX_KS>(key_size, job, kt, s)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn attend_head_avx2(
+    key_size: usize,
+    job: &HeadJob<'_>,
+    kt: &mut Vec<f32>,
+    s: &mut Vec<f32>,
+) {
+    if key_size == 64 {
+        attend_head::<true, false, 64, 64>(key_size, job, kt, s)
+    } else {
+        attend_head::<true, false, 0, MAX_KS>(key_size, job, kt, s)
     }
 }
 
@@ -699,9 +753,9 @@ unsafe impl Sync for HeadJob<'_> {}
 /// Every job's pointers are valid for the rows its mask and queries name,
 /// and no two jobs write the same output values.
 pub(crate) unsafe fn attention(pool: &Pool, key_size: usize, jobs: &[HeadJob<'_>], bf16: bool) {
-    let fast = has_avx512();
+    let isa = build();
     #[cfg(target_arch = "x86_64")]
-    if bf16 && fast && mgdt_kernels::tiles::available() {
+    if bf16 && isa == Build::Avx512 && mgdt_kernels::tiles::available() {
         pool.run(jobs.len(), |i| {
             TILE_SCRATCH.with(|cell| attend_head_tiles(key_size, &jobs[i], &mut cell.borrow_mut()));
         });
@@ -713,12 +767,13 @@ pub(crate) unsafe fn attention(pool: &Pool, key_size: usize, jobs: &[HeadJob<'_>
         ATTN_SCRATCH.with(|cell| {
             let (kt, s) = &mut *cell.borrow_mut();
             #[cfg(target_arch = "x86_64")]
-            if fast {
-                attend_head_avx512(key_size, job, kt, s);
-                return;
+            match isa {
+                Build::Avx512 => return attend_head_avx512(key_size, job, kt, s),
+                Build::Avx2 => return attend_head_avx2(key_size, job, kt, s),
+                Build::Portable => {}
             }
-            let _ = fast;
-            attend_head::<false, 0, MAX_KS>(key_size, job, kt, s);
+            let _ = isa;
+            attend_head::<false, false, 0, MAX_KS>(key_size, job, kt, s);
         });
     });
 }
@@ -849,15 +904,29 @@ mod tests {
                     match build {
                         0 => attention(&pool, ks, std::slice::from_ref(&job), false),
                         2 => attention(&pool, ks, std::slice::from_ref(&job), true),
+                        #[cfg(target_arch = "x86_64")]
+                        3 => {
+                            let (mut kt, mut s) = (Vec::new(), Vec::new());
+                            attend_head_avx2(ks, &job, &mut kt, &mut s);
+                        }
                         _ => {
                             let (mut kt, mut s) = (Vec::new(), Vec::new());
-                            attend_head::<false, 0, MAX_KS>(ks, &job, &mut kt, &mut s);
+                            attend_head::<false, false, 0, MAX_KS>(ks, &job, &mut kt, &mut s);
                         }
                     }
                 }
                 out
             };
-            for build in [0, 1] {
+            // Build 3, the AVX2 one, also where the dispatch (build 0)
+            // picks AVX-512.
+            let avx2 = cfg!(target_arch = "x86_64") && mgdt_kernels::cpu_features().avx2_fma;
+            if !avx2 {
+                eprintln!("skipping the AVX2 build: the CPU has no AVX2 + FMA");
+            }
+            for build in [0, 1, 3] {
+                if build == 3 && !avx2 {
+                    continue;
+                }
                 let got = run(build);
                 for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
                     assert!(
@@ -905,12 +974,21 @@ mod tests {
                 .collect();
             let scale: Vec<f32> = (0..d).map(|i| 0.5 + i as f32 * 0.03).collect();
             let offset: Vec<f32> = (0..d).map(|i| i as f32 * -0.01).collect();
-            // The build this CPU dispatches to, on the pool, and the portable one.
+            // The build this CPU dispatches to, on the pool, the portable one
+            // and, where the CPU has it, the AVX2 one.
             let mut pooled = vec![0f32; rows * d];
             layer_norm(&pool, &x, &scale, &offset, &mut pooled);
             let mut portable = vec![0f32; rows * d];
             layer_norm_rows::<false>(&x, &scale, &offset, &mut portable, 0, rows);
-            for (build, out) in [("dispatched", &pooled), ("portable", &portable)] {
+            let mut builds = vec![("dispatched", pooled), ("portable", portable)];
+            #[cfg(target_arch = "x86_64")]
+            if mgdt_kernels::cpu_features().avx2_fma {
+                let mut avx2 = vec![0f32; rows * d];
+                // SAFETY: AVX2 and FMA checked above.
+                unsafe { layer_norm_rows_avx2(&x, &scale, &offset, &mut avx2, 0, rows) };
+                builds.push(("avx2", avx2));
+            }
+            for (build, out) in &builds {
                 for r in 0..rows {
                     let row: Vec<f64> = x[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
                     let mean = row.iter().sum::<f64>() / d as f64;

@@ -67,7 +67,7 @@ echo "== engine ($modes), batch $batch"
 load_end=$(cut -d' ' -f1-3 /proc/loadavg)
 
 cpu=$(lscpu 2>/dev/null | sed -n 's/^Model name: *//p' | head -n1)
-isa=$(grep -m1 -o -w -E 'avx512f|avx512_bf16|amx_bf16|amx_tile' /proc/cpuinfo 2>/dev/null | sort -u | tr '\n' ' ' || true)
+isa=$(grep -m1 -o -w -E 'avx2|fma|avx512f|avx512_bf16|amx_bf16|amx_tile' /proc/cpuinfo 2>/dev/null | sort -u | tr '\n' ' ' || true)
 [ -n "$isa" ] && cpu="$cpu (${isa% })"
 cores=$(nproc)
 python3 - "$work/reference.json" "$work/engine.json" "$size" "$steps" "$warmup" \

@@ -26,7 +26,8 @@ pub enum MatmulBackend {
     Candle,
     /// The weights packed once at load for the `mgdt-kernels` kernels:
     /// `F32` is exact (AMX on operands split into three bf16 parts where
-    /// the CPU has AMX, else AVX-512, else a portable kernel), `Bf16` is
+    /// the CPU has AMX, else AVX-512, else AVX2 + FMA, else a portable
+    /// kernel), `Bf16` is
     /// the fast mode (bf16 weights and activations, f32
     /// accumulation; AMX where the CPU has it). On AMX the agent step's
     /// attention (the policy passes) multiplies in bf16 too: queries,

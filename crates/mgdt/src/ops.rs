@@ -746,8 +746,8 @@ unsafe impl Send for HeadJob<'_> {}
 unsafe impl Sync for HeadJob<'_> {}
 
 /// Runs every head job on the pool. With `bf16` (fast mode) and AMX
-/// usable, on tiles ([`attend_head_tiles`]); otherwise in f32 (AVX-512 or
-/// portable).
+/// usable, on tiles ([`attend_head_tiles`]); otherwise in f32 (AVX-512,
+/// AVX2 + FMA or portable: [`Build`]).
 ///
 /// # Safety
 /// Every job's pointers are valid for the rows its mask and queries name,
@@ -789,8 +789,9 @@ mod tests {
         ((x >> 40) as f32 / (1u64 << 23) as f32) - 1.0
     }
 
-    /// Every build of the attention (AVX-512 with the key size known or
-    /// not, and the portable one, forced) against an f64 computation, over a
+    /// Every build of the attention (the dispatched one, the AVX2 one where
+    /// the CPU has it, and the portable one, forced) against an f64
+    /// computation, over a
     /// cached prefix plus own rows, with masked keys inside a query's range.
     #[test]
     fn attention_matches_f64_on_every_build() {

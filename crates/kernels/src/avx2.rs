@@ -21,8 +21,8 @@
 //! the 40 matmuls of a batch-1 step (M = 154) take 449-465 ms against the
 //! `gemm` crate's 534-616 ms in the same runs, and the two tie at M = 1232;
 //! one thread runs at 81% of a register-only FMA loop. 192-row blocks,
-//! column-group unit order and `prefetcht1` of the next weight micro-panel
-//! were no faster (the prefetch was 8% slower).
+//! column-group unit order, `prefetcht1` of the next weight micro-panel and
+//! a k loop unrolled by 4 were no faster (the prefetch was 8% slower).
 //!
 //! Each output element is computed by exactly one thread as the same sum
 //! `((b + S_0) + S_1) + ...` of K-block FMA chains `S_i`, so results are

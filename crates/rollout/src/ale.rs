@@ -47,11 +47,26 @@ pub struct Ale {
     minimal: Vec<u8>,
 }
 
-// SAFETY: an ALEInterface owns all of its state (emulator, settings, RNG) and
-// is used through `&mut self` only, so moving it to another thread is sound.
-// The only process-wide state ALE touches is its logger mode, which is set to
-// the same value by every instance.
+// SAFETY: an ALEInterface owns its emulator, settings and RNG and is used
+// through `&mut self` only, so moving it to another thread is sound. What
+// ALE shares between instances (its logger mode, Stella's static CPU and TIA
+// tables, which each console construction rewrites) is only touched while
+// creating, loading or deleting an instance, and those hold `ALE_SETUP`.
 unsafe impl Send for Ale {}
+
+/// Held while an ALE instance is created, (re)loads a ROM or is deleted.
+/// Concurrent loads on two rollout workers corrupted the heap (about one
+/// run in ten of `mtro-run --game Breakout,Pong --batch 2`: glibc's
+/// "malloc(): unaligned tcache chunk" inside `loadROM` and `setInt`), while
+/// stepping instances in parallel never did; loads happen once per episode,
+/// so serialising them costs nothing measurable.
+static ALE_SETUP: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// [`ALE_SETUP`], also after a panic elsewhere poisoned it (the guarded
+/// state is ALE's, not the mutex's).
+fn setup_lock() -> std::sync::MutexGuard<'static, ()> {
+    ALE_SETUP.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 impl std::fmt::Debug for Ale {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -74,11 +89,14 @@ impl Ale {
             }
         })?;
         check_opts(&opts)?;
-        // SAFETY: setLoggerMode only stores a global enum value; ALE_new returns
-        // a fresh heap object that we own until Drop.
-        let ptr = unsafe {
-            ale_sys::setLoggerMode(2);
-            ale_sys::ALE_new()
+        let ptr = {
+            let _setup = setup_lock();
+            // SAFETY: setLoggerMode only stores a global enum value; ALE_new
+            // returns a fresh heap object that we own until Drop.
+            unsafe {
+                ale_sys::setLoggerMode(2);
+                ale_sys::ALE_new()
+            }
         };
         if ptr.is_null() {
             return Err(RolloutError::Worker("ALE_new returned null".into()));
@@ -97,6 +115,7 @@ impl Ale {
     }
 
     fn load(&mut self, opts: AleOptions) {
+        let _setup = setup_lock();
         let set_int = |p, k: &str, v: i32| {
             let k = CString::new(k).expect("static key");
             // SAFETY: valid instance and NUL-terminated key; known setting names.
@@ -244,6 +263,7 @@ fn check_opts(opts: &AleOptions) -> Result<()> {
 impl Drop for Ale {
     fn drop(&mut self) {
         // SAFETY: `ptr` came from ALE_new and is deleted exactly once.
+        let _setup = setup_lock();
         unsafe { ale_sys::ALE_del(self.ptr) }
     }
 }

@@ -48,10 +48,12 @@ pub struct Ale {
 }
 
 // SAFETY: an ALEInterface owns its emulator, settings and RNG and is used
-// through `&mut self` only, so moving it to another thread is sound. What
-// ALE shares between instances (its logger mode, Stella's static CPU and TIA
-// tables, which each console construction rewrites) is only touched while
-// creating, loading or deleting an instance, and those hold `ALE_SETUP`.
+// through `&mut self` only, so moving it to another thread is sound. ALE
+// also has process-wide state (its logger mode, Stella's static CPU and TIA
+// tables, which each console construction rewrites, and whatever made
+// concurrent loads corrupt the heap, not pinned down): creating, loading and
+// deleting an instance hold `ALE_SETUP`; stepping instances in parallel has
+// never failed.
 unsafe impl Send for Ale {}
 
 /// Held while an ALE instance is created, (re)loads a ROM or is deleted.

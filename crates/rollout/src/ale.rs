@@ -19,6 +19,8 @@ use crate::games::{Game, NUM_FULL_ACTIONS};
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct AleOptions {
     /// ALE's `random_seed` (1..=i32::MAX; ALE treats 0 as "seed from the clock").
+    /// ALE 0.6 also draws the initial console RAM from it, so some games
+    /// depend on it even without sticky actions (`tests/ale_py.rs`).
     pub seed: u32,
     /// Probability that the emulator repeats the previous action instead of
     /// the given one, per frame (0 = deterministic, 0.25 = "sticky actions").

@@ -21,6 +21,17 @@
 //! assert_eq!(frame.len(), 84 * 84);
 //! ```
 //!
+//! ## ALE 0.6 and today's ale-py
+//!
+//! The emulator is ALE 0.6, the core the DQN Replay Dataset was recorded
+//! with; the ROMs come from the ale-py wheel. Against ale-py 0.12.1 (a newer
+//! ALE), the same 2,000 random actions give the same screens, rewards, lives
+//! and game overs in 45 of the 60 games at seed 1 (`tests/ale_py.rs`, which
+//! also lists the other 15 and what was measured about them). ALE 0.6 draws
+//! the initial console RAM from its seeded random generator, so in some games
+//! the emulator seed ([`episode_seed`]) changes an episode even without sticky
+//! actions, which it never does in ale-py 0.12.1.
+//!
 //! Playing a real game needs the ROMs (`tools/setup.sh` installs them):
 //!
 //! ```no_run

@@ -52,7 +52,8 @@ fn same_seed_same_actions_same_frames_and_rewards() {
         a.1.iter().sum::<f32>() > 0.0,
         "the sweep should hit some bricks"
     );
-    // Without sticky actions the emulator is deterministic: the seed does not matter.
+    // Without sticky actions Breakout does not depend on the seed (some games do:
+    // ALE 0.6 draws the initial console RAM from it, see tests/ale_py.rs).
     let c = play("Breakout", &cfg, 99, &acts);
     assert_eq!(a, c);
 }

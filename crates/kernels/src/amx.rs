@@ -139,12 +139,14 @@ pub(crate) fn split<const P: usize>(v: f32) -> [u16; P] {
 pub(crate) use x86::{configure_tiles, forward, pack_input, release_tiles, stage_with};
 
 /// A matmul's input: f32 rows, or A tiles already packed.
+#[cfg(target_arch = "x86_64")]
 pub(crate) enum Input<'a> {
     Rows(&'a [f32]),
     Tiles(&'a [u16]),
 }
 
 /// A matmul's output: f32 rows, or the A tiles of the next layer's input.
+#[cfg(target_arch = "x86_64")]
 pub(crate) enum Output<'a> {
     Rows(&'a mut [f32]),
     Tiles(&'a mut [u16]),

@@ -62,6 +62,7 @@ pub use bf16::{bf16_bits_to_f32, f32_to_bf16_bits, round_to_bf16};
 pub use cpu::{cpu_features, CpuFeatures};
 pub use pool::Pool;
 
+#[cfg(target_arch = "x86_64")]
 use amx::{Input, Output};
 use scratch::AVec;
 
@@ -485,6 +486,8 @@ impl PackedLinear {
     ///
     /// # Panics
     /// If `x.len() != m * k`, or when called from inside a job of `pool`.
+    // Only the AMX packers use the pool.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
     pub fn stage(&self, x: &[f32], m: usize, out: &mut Staged, pool: &Pool) {
         let k = self.k;
         assert_eq!(
@@ -719,6 +722,7 @@ pub struct Staged {
     /// bf16 parts per value in `tiles`; 0: the values are f32 `rows`.
     parts: usize,
     rows: Vec<f32>,
+    #[cfg(target_arch = "x86_64")]
     tiles: Option<AVec<u16>>,
     /// f32 output of a layer whose kernel cannot write tiles directly.
     scratch: Vec<f32>,
@@ -765,10 +769,12 @@ impl Staged {
         }
     }
 
+    #[cfg(target_arch = "x86_64")]
     fn tiles(&self) -> &[u16] {
         self.tiles.as_ref().map(|t| t.as_slice()).unwrap_or(&[])
     }
 
+    #[cfg(target_arch = "x86_64")]
     fn tiles_mut(&mut self) -> &mut [u16] {
         self.tiles
             .as_mut()

@@ -88,6 +88,7 @@ impl<T: Copy> AVec<T> {
         })
     }
 
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub(crate) fn as_slice(&self) -> &[T] {
         // SAFETY: `ptr` holds `len` initialised values (zeroed at creation).
         unsafe { std::slice::from_raw_parts(self.ptr.as_ptr(), self.len) }
@@ -98,6 +99,7 @@ impl<T: Copy> AVec<T> {
         unsafe { std::slice::from_raw_parts_mut(self.ptr.as_ptr(), self.len) }
     }
 
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub(crate) fn as_ptr(&self) -> *const T {
         self.ptr.as_ptr()
     }

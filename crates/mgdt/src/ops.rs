@@ -981,6 +981,7 @@ mod tests {
             layer_norm(&pool, &x, &scale, &offset, &mut pooled);
             let mut portable = vec![0f32; rows * d];
             layer_norm_rows::<false>(&x, &scale, &offset, &mut portable, 0, rows);
+            #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))]
             let mut builds = vec![("dispatched", pooled), ("portable", portable)];
             #[cfg(target_arch = "x86_64")]
             if mgdt_kernels::cpu_features().avx2_fma {

@@ -7,11 +7,14 @@ cd "$(dirname "$0")/.."
 
 # --bench: also the benchmark baseline's packages (JAX for the CPU, used by
 # tools/bench_reference.py and tools/bench.sh); the default setup has no JAX.
-BENCH=0
+# --aarch64: also a cross compiler and qemu-user, for `tools/test.sh --aarch64`
+# (the whole test suite built for 64-bit ARM and run under emulation).
+BENCH=0 AARCH64=0
 for arg in "$@"; do
     case "$arg" in
         --bench) BENCH=1 ;;
-        *) echo "setup.sh: error: unknown option $arg (expected --bench or nothing)" >&2; exit 2 ;;
+        --aarch64) AARCH64=1 ;;
+        *) echo "setup.sh: error: unknown option $arg (expected --bench, --aarch64 or nothing)" >&2; exit 2 ;;
     esac
 done
 
@@ -25,6 +28,20 @@ $SUDO apt-get install -y -qq --no-install-recommends cmake g++ zlib1g-dev pkg-co
 # nasm: SIMD code of the libjpeg-turbo that turbojpeg-sys builds for the rollout
 # crate's JPEG round trip (optional: without it the C code gives the same pixels).
 $SUDO apt-get install -y -qq --no-install-recommends nasm >/dev/null
+
+if [ "$AARCH64" = 1 ]; then
+    # zlib for ARM (the emulator links it) and the arm64 C libraries the test
+    # binaries load under qemu come from Debian's arm64 archive (multiarch).
+    $SUDO dpkg --add-architecture arm64
+    $SUDO apt-get update -qq
+    $SUDO apt-get install -y -qq --no-install-recommends gcc-aarch64-linux-gnu g++-aarch64-linux-gnu \
+        libc6-dev-arm64-cross qemu-user zlib1g-dev:arm64 libstdc++6:arm64 >/dev/null
+fi
+
+# --- Rust targets -------------------------------------------------------------
+# The 64-bit ARM standard library: CI lints the engine's crates for a CPU
+# without any of the x86 kernels, so the portable fallback keeps building.
+rustup target add aarch64-unknown-linux-gnu
 
 # --- Python packages --------------------------------------------------------
 python3 -m pip install -q --disable-pip-version-check -r tools/requirements.txt

@@ -5,8 +5,36 @@
 # the committed reference fixtures, doctests), the library examples, and the
 # Python tools' tests. Long runs (a full 50-episode evaluation, benchmarks)
 # are not part of it: see the README.
+#
+# --aarch64: instead, build the workspace for 64-bit ARM and run its tests
+# under qemu-user (the portable kernels on a CPU without the x86 ones; needs
+# `tools/setup.sh --aarch64`; slow: everything runs emulated).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+case "${1:-}" in
+    "") ;;
+    --aarch64)
+        for tool in aarch64-linux-gnu-gcc aarch64-linux-gnu-g++ qemu-aarch64; do
+            command -v "$tool" >/dev/null || {
+                echo "test.sh: error: --aarch64 needs $tool (run tools/setup.sh --aarch64)" >&2; exit 2; }
+        done
+        # The binaries load Debian's arm64 libraries (multiarch, from
+        # setup.sh); qemu's -L with the cross sysroot instead hung a test.
+        [ -e /lib/ld-linux-aarch64.so.1 ] || {
+            echo "test.sh: error: --aarch64 needs /lib/ld-linux-aarch64.so.1 (libc6:arm64; run tools/setup.sh --aarch64)" >&2; exit 2; }
+        export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc
+        export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER=qemu-aarch64
+        echo "== cargo test (workspace, aarch64 under qemu-user)"
+        # The CLI's end-to-end tests start its binaries as child processes,
+        # which the host cannot execute without a binfmt_misc entry for ARM;
+        # here they are built, and the CLI's unit tests run.
+        cargo test --workspace --all-targets --target aarch64-unknown-linux-gnu --exclude mtro-cli
+        cargo test -p mtro-cli --lib --bins --target aarch64-unknown-linux-gnu
+        cargo test -p mtro-cli --tests --no-run --target aarch64-unknown-linux-gnu
+        exit 0 ;;
+    *) echo "test.sh: error: unknown option $1 (expected --aarch64 or nothing)" >&2; exit 2 ;;
+esac
 
 echo "== cargo test (workspace)"
 cargo test --workspace --all-targets

@@ -5,14 +5,14 @@
 //!
 //! At ALE seed 1 the two emulators agree frame for frame (screens, rewards,
 //! lives, game overs) on 45 of the 60 games. On the 15 of
-//! [`DIFFER_FROM_ALE_PY`] they part within the first 1,000 frames. Measured,
-//! not a full explanation: right after loading, the console RAM of 12 of the
-//! 15 already differs from ale-py's (1-31 of 128 bytes; 2-9 bytes also in 5 of
-//! the 45 games that agree for all 2,000 frames); ALE 0.6 draws the initial
-//! console RAM and RIOT timer from its seeded random generator
-//! (`emucore/M6532.cxx`), and 7 games' ALE 0.6 traces differ between seeds 5
-//! and 6 (Berzerk among them: it agrees with ale-py at seed 1, not at seed 5),
-//! while no game's ale-py 0.12.1 trace depends on the seed.
+//! [`DIFFER_FROM_ALE_PY`] they part (at seed 5 within the first 1,000 frames,
+//! most within 130). Measured, not a full explanation: right after loading, the
+//! console RAM of 12 of the 15 already differs from ale-py's (1-31 of 128
+//! bytes; 2-9 bytes also in 5 of the 45 games that agree for all 2,000 frames);
+//! ALE 0.6 draws the initial console RAM and RIOT timer from its seeded random
+//! generator (`emucore/M6532.cxx`), and 7 games' ALE 0.6 traces differ between
+//! seeds 5 and 6 (Berzerk among them: it agrees with ale-py at seed 1, not at
+//! seed 5), while no game's ale-py 0.12.1 trace depends on the seed.
 
 use std::collections::BTreeMap;
 

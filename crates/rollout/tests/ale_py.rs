@@ -14,6 +14,8 @@
 //! seeds 5 and 6 (Berzerk among them: it agrees with ale-py at seed 1, not at
 //! seed 5), while no game's ale-py 0.12.1 trace depends on the seed.
 
+mod common;
+
 use std::collections::BTreeMap;
 
 use rollout::ale::{Ale, AleOptions};
@@ -69,11 +71,6 @@ fn fold(digest: u64, h: u64, reward: i32, lives: i32, over: bool) -> u64 {
     .fold(digest, |d, &v| d.wrapping_mul(31).wrapping_add(v))
 }
 
-fn lcg(x: u64) -> u64 {
-    x.wrapping_mul(6_364_136_223_846_793_005)
-        .wrapping_add(1_442_695_040_888_963_407)
-}
-
 /// The trace of `make_ale_py_traces.py`, on the rollout crate's ALE.
 fn trace(rom: &str, action_seed: u64) -> Trace {
     let game = games::by_rom(rom).unwrap_or_else(|| panic!("{rom}: not in the game table"));
@@ -89,7 +86,7 @@ fn trace(rom: &str, action_seed: u64) -> Trace {
     let mut digest = fold(0, screen_hash(&screen), 0, 0, false);
     let (mut x, mut reward, mut game_overs, mut checkpoints) = (action_seed, 0i64, 0u32, vec![]);
     for k in 0..FRAMES {
-        x = lcg(x);
+        x = common::lcg(x);
         let action = minimal[((x >> 33) % minimal.len() as u64) as usize];
         let r = ale.act(action).unwrap();
         reward += i64::from(r);

@@ -1,5 +1,7 @@
 //! Preprocessing against hand-computed values and OpenCV's own outputs.
 
+mod common;
+
 use rollout::preprocess::{
     max_pool, resize_area, resize_area_into, rgb_to_gray, JpegCodec, Preprocessor, MODEL_FRAME_LEN,
 };
@@ -63,13 +65,11 @@ fn area_resize_rejects_bad_shapes() {
     assert!(e.contains("5x3") && e.contains("found 10"), "{e}");
 }
 
-const MASK: u128 = (1 << 64) - 1;
-
 fn lcg_frame(h: usize, w: usize, seed: u64) -> Vec<u8> {
-    let mut x = seed as u128;
+    let mut x = seed;
     (0..h * w)
         .map(|_| {
-            x = (x * 6364136223846793005 + 1442695040888963407) & MASK;
+            x = common::lcg(x);
             (x >> 56) as u8
         })
         .collect()

@@ -19,3 +19,10 @@ pub fn scratch(name: &str) -> std::path::PathBuf {
     std::fs::create_dir_all(&d).unwrap();
     d
 }
+
+/// One step of the 64-bit LCG the tests' generated inputs use (Knuth's MMIX
+/// constants; the fixture scripts in `tests/data/` step the same one).
+pub fn lcg(x: u64) -> u64 {
+    x.wrapping_mul(6_364_136_223_846_793_005)
+        .wrapping_add(1_442_695_040_888_963_407)
+}

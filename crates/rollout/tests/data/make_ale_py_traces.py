@@ -1,6 +1,6 @@
 """Writes ale-py-traces.tsv: what ale-py (a separately built, newer ALE) shows
 for a fixed random action sequence in every game of the project's table. The
-emulator test (tests/emulator.rs) replays the same sequence on the ALE 0.6
+emulator test (tests/ale_py.rs) replays the same sequence on the ALE 0.6
 that the rollout crate builds and compares frame for frame.
 
 Run with `python3 make_ale_py_traces.py [--out FILE]` (needs the ale-py and

@@ -43,6 +43,13 @@ fi
 # without any of the x86 kernels, so the portable fallback keeps building.
 rustup target add aarch64-unknown-linux-gnu
 
+# --- Rust tools ---------------------------------------------------------------
+# cargo-machete: CI's check for dependencies no crate uses. Pinned: 0.10 needs
+# a newer Rust than this toolchain.
+if ! cargo machete --version 2>/dev/null | grep -q '^0\.9\.1$'; then
+    cargo install --quiet --locked cargo-machete --version 0.9.1
+fi
+
 # --- Python packages --------------------------------------------------------
 python3 -m pip install -q --disable-pip-version-check -r tools/requirements.txt
 if [ "$BENCH" = 1 ]; then

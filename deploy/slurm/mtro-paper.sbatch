@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The paper's evaluation (39 games x 5 strategies x 50 episodes = 9,750 episodes)
-# as a Slurm job array: array task I runs `mtro-run --shard I/N` (N = the
-# array's size) into $RUN/shard-I, and report.sbatch merges the shards.
+# as a Slurm job array: array task I runs `mtro-run --shard I/N` (N =
+# $SHARDS, 64) into $RUN/shard-I, and report.sbatch merges the shards.
 # Submit both with deploy/slurm/submit.sh (see deploy/README.md):
 #
 #   RUN=/shared/runs/paper deploy/slurm/submit.sh
@@ -10,7 +10,9 @@
 # SIGTERM to this shell (--signal=B:TERM@120), the shell forwards it to
 # mtro-run, waits until mtro-run has stopped cleanly, runs
 # `scontrol requeue` for its own array task and exits 0. The requeued task
-# starts again with --resume and continues where it stopped.
+# starts again with --resume and continues where it stopped. scancel,
+# `scontrol requeue` and the hard time limit are Slurm's own: it signals
+# mtro-run itself, and this script neither signals again nor requeues.
 #SBATCH --job-name=mtro-paper
 #SBATCH --array=0-63
 #SBATCH --cpus-per-task=8

@@ -1,29 +1,49 @@
-//! Small PNG charts for the command-line tools: line charts, labelled bar
-//! charts and histograms, laid out as panels side by side (or in a grid)
-//! under an optional figure title. `mtro-stats plot` draws the MTRO paper's
-//! kind of figure with it (N(R), P_offline(expert | R), the MGDT prior);
-//! `mtro-run --plot` reuses it for scores per episode and HNS bars.
+//! Charts for the command-line tools, drawn with `plotters`: line charts
+//! (with optional confidence bands), bar series over a numeric axis
+//! (histograms), horizontal labelled bars and interval estimates, laid out as
+//! panels in a grid under an optional figure title, with one legend for the
+//! whole figure below the panels (never on top of the data).
+//! `mtro-stats plot` draws the MTRO paper's kind of figure with it (N(R),
+//! P_offline(expert | R), the MGDT prior); `mtro-run --plot` its summary's
+//! charts.
 //!
-//! Text uses an 8x8 bitmap font (ASCII), so no font file is needed.
-//! Non-finite values are gaps: a NaN bar is not drawn, a NaN point breaks
-//! its line.
+//! [`Figure::save`] writes the PNG, an SVG beside it and the numbers behind
+//! the chart as CSV, so that a chart can be redrawn in another tool. Text
+//! uses DejaVu Sans, compiled into the binary (`crates/cli/data/fonts`,
+//! Bitstream Vera licence), so no system font is needed. Colours follow the
+//! names: a series, bar panel or interval row with the same name has the same
+//! colour in every panel of a figure. Non-finite values are gaps: a NaN bar
+//! is not drawn, a NaN point breaks its line.
 //!
 //! ```
 //! use mtro_cli::plot::{Figure, Panel, Series};
 //! let fig = Figure::new("Pong")
-//!     .with_panel(Panel::bars("HNS", "game", "score", vec!["Pong".into()], vec![1.2]))
+//!     .with_panel(Panel::bars("HNS", "score", "game", vec!["Pong".into()], vec![1.2]))
 //!     .with_panel(Panel::lines(
 //!         "score per episode", "episode", "score",
 //!         vec![Series::new("mtro", vec![(0.0, -21.0), (1.0, 3.0)])],
 //!     ));
 //! let img = fig.render().unwrap();
 //! assert_eq!(img.width(), 2 * fig.panel_width);
+//! assert!(fig.to_csv().contains("score per episode,mtro,1,,3,,"));
 //! ```
 
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
-use font8x8::UnicodeFonts;
-use image::{Rgb, RgbImage};
+use image::RgbImage;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use plotters::style::{register_font, FontStyle};
+
+/// DejaVu Sans, the charts' only font.
+const FONT: &[u8] = include_bytes!("../data/fonts/DejaVuSans.ttf");
+const FAMILY: &str = "sans-serif";
+
+/// Height of the figure's title band in pixels.
+pub const TITLE_BAND: u32 = 30;
 
 /// Errors of building or writing a chart.
 #[derive(Debug, thiserror::Error)]
@@ -55,7 +75,13 @@ pub enum PlotError {
         /// The width given.
         width: f64,
     },
-    /// The PNG could not be written.
+    /// The embedded font could not be registered.
+    #[error("the embedded chart font cannot be loaded: {0}")]
+    Font(String),
+    /// The drawing library failed.
+    #[error("cannot draw the chart: {0}")]
+    Draw(String),
+    /// The PNG could not be encoded or written.
     #[error("{}: cannot write the PNG: {source}", path.display())]
     Write {
         /// The output file.
@@ -63,49 +89,94 @@ pub enum PlotError {
         /// The encoder's or file system's error.
         source: image::ImageError,
     },
+    /// The SVG or CSV could not be written.
+    #[error("{}: cannot write: {source}", path.display())]
+    Io {
+        /// The output file.
+        path: PathBuf,
+        /// The file system's error.
+        source: std::io::Error,
+    },
 }
 
-/// One named line of a line chart.
+/// How a series is drawn.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Style {
+    /// A line through the points.
+    Line,
+    /// A bar of this width centred on each point's x, from 0 to its y.
+    Bars {
+        /// Bar width in x units.
+        width: f64,
+    },
+}
+
+/// One named series of a chart over a numeric x axis.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Series {
     /// Legend text (empty: no legend entry).
     pub name: String,
     /// `(x, y)` points, drawn in order.
     pub points: Vec<(f64, f64)>,
+    /// A confidence band `(low, high)` per point (empty: none), drawn shaded.
+    pub band: Vec<(f64, f64)>,
+    /// Line or bars.
+    pub style: Style,
 }
 
 impl Series {
-    /// A series from its name and points.
+    /// A line from its name and points.
     pub fn new(name: &str, points: Vec<(f64, f64)>) -> Series {
         Series {
             name: name.into(),
             points,
+            band: Vec::new(),
+            style: Style::Line,
         }
     }
+
+    /// Adds a confidence band, one `(low, high)` per point.
+    pub fn with_band(mut self, band: Vec<(f64, f64)>) -> Series {
+        self.band = band;
+        self
+    }
+
+    /// Draws the series as bars of `width` centred on the points.
+    pub fn as_bars(mut self, width: f64) -> Series {
+        self.style = Style::Bars { width };
+        self
+    }
+}
+
+/// One row of an interval-estimate panel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Interval {
+    /// Row label (and colour key), e.g. a strategy.
+    pub label: String,
+    /// Point estimate.
+    pub point: f64,
+    /// Lower end.
+    pub low: f64,
+    /// Upper end.
+    pub high: f64,
 }
 
 /// What a panel shows.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Content {
-    /// Lines over a numeric x axis.
-    Lines(Vec<Series>),
-    /// One bar per label, over a categorical x axis.
+    /// Series over a numeric x axis.
+    Series(Vec<Series>),
+    /// One horizontal bar per label (labels on the y axis, top to bottom),
+    /// in the colour of the panel's `color_key`.
     Bars {
-        /// Bar labels (shown under the axis, thinned out when crowded).
+        /// Bar labels.
         labels: Vec<String>,
-        /// Bar heights.
+        /// Bar lengths.
         values: Vec<f64>,
     },
-    /// Contiguous bars over a numeric x axis: bin `i` covers
-    /// `[start + i width, start + (i + 1) width)`.
-    Histogram {
-        /// Left edge of the first bin.
-        start: f64,
-        /// Width of every bin.
-        width: f64,
-        /// Bin heights.
-        values: Vec<f64>,
-    },
+    /// rliable's interval estimates: per row a bar from low to high with a
+    /// tick at the point estimate (rows top to bottom).
+    Intervals(Vec<Interval>),
 }
 
 /// One chart: a title, axis labels and its content.
@@ -115,24 +186,34 @@ pub struct Panel {
     pub title: String,
     /// Label of the x axis.
     pub x_label: String,
-    /// Label of the y axis (drawn vertically).
+    /// Label of the y axis.
     pub y_label: String,
     /// What is drawn.
     pub content: Content,
+    /// Colour key of [`Content::Bars`] (`None`: the first colour).
+    pub color_key: Option<String>,
+    /// Fixed y range (`None`: from the data).
+    pub y_range: Option<(f64, f64)>,
 }
 
 impl Panel {
-    /// A line chart.
-    pub fn lines(title: &str, x_label: &str, y_label: &str, series: Vec<Series>) -> Panel {
+    fn with(title: &str, x_label: &str, y_label: &str, content: Content) -> Panel {
         Panel {
             title: title.into(),
             x_label: x_label.into(),
             y_label: y_label.into(),
-            content: Content::Lines(series),
+            content,
+            color_key: None,
+            y_range: None,
         }
     }
 
-    /// A bar chart with one label per bar.
+    /// A chart of series (lines, bars, bands).
+    pub fn lines(title: &str, x_label: &str, y_label: &str, series: Vec<Series>) -> Panel {
+        Panel::with(title, x_label, y_label, Content::Series(series))
+    }
+
+    /// Horizontal bars, one per label; `x_label` names the values.
     pub fn bars(
         title: &str,
         x_label: &str,
@@ -140,15 +221,11 @@ impl Panel {
         labels: Vec<String>,
         values: Vec<f64>,
     ) -> Panel {
-        Panel {
-            title: title.into(),
-            x_label: x_label.into(),
-            y_label: y_label.into(),
-            content: Content::Bars { labels, values },
-        }
+        Panel::with(title, x_label, y_label, Content::Bars { labels, values })
     }
 
-    /// A histogram with bins of `width` from `start`.
+    /// A histogram with bins of `width` from `start` (bin `i` covers
+    /// `[start + i width, start + (i + 1) width)`).
     pub fn histogram(
         title: &str,
         x_label: &str,
@@ -157,15 +234,49 @@ impl Panel {
         width: f64,
         values: Vec<f64>,
     ) -> Panel {
-        Panel {
-            title: title.into(),
-            x_label: x_label.into(),
-            y_label: y_label.into(),
-            content: Content::Histogram {
-                start,
-                width,
-                values,
-            },
+        let points = values
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| (start + (i as f64 + 0.5) * width, v))
+            .collect();
+        Panel::lines(
+            title,
+            x_label,
+            y_label,
+            vec![Series::new("", points).as_bars(width)],
+        )
+    }
+
+    /// Interval estimates, one row per entry.
+    pub fn intervals(title: &str, x_label: &str, rows: Vec<Interval>) -> Panel {
+        Panel::with(title, x_label, "", Content::Intervals(rows))
+    }
+
+    /// Sets the colour key of a bar panel.
+    pub fn with_color_key(mut self, key: &str) -> Panel {
+        self.color_key = Some(key.into());
+        self
+    }
+
+    /// Fixes the y range.
+    pub fn with_y_range(mut self, low: f64, high: f64) -> Panel {
+        self.y_range = Some((low, high));
+        self
+    }
+
+    fn rows(&self) -> usize {
+        match &self.content {
+            Content::Series(_) => 0,
+            Content::Bars { labels, .. } => labels.len(),
+            Content::Intervals(r) => r.len(),
+        }
+    }
+
+    fn row_labels(&self) -> Vec<&str> {
+        match &self.content {
+            Content::Series(_) => Vec::new(),
+            Content::Bars { labels, .. } => labels.iter().map(String::as_str).collect(),
+            Content::Intervals(r) => r.iter().map(|i| i.label.as_str()).collect(),
         }
     }
 }
@@ -181,22 +292,117 @@ pub struct Figure {
     pub columns: usize,
     /// Width of one panel in pixels.
     pub panel_width: u32,
-    /// Height of one panel in pixels.
+    /// Height of one panel in pixels (at least; panels of many bars grow).
     pub panel_height: u32,
 }
 
-const WHITE: Rgb<u8> = Rgb([255, 255, 255]);
-const BLACK: Rgb<u8> = Rgb([0, 0, 0]);
-const GRID: Rgb<u8> = Rgb([225, 225, 225]);
-const PALETTE: [Rgb<u8>; 6] = [
-    Rgb([31, 119, 180]),
-    Rgb([255, 127, 14]),
-    Rgb([44, 160, 44]),
-    Rgb([214, 39, 40]),
-    Rgb([148, 103, 189]),
-    Rgb([140, 86, 75]),
+const PALETTE: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
 ];
-const TITLE_BAND: u32 = 30;
+const GRID: RGBColor = RGBColor(230, 230, 230);
+const LEGEND_ROW: u32 = 24;
+const ROW_PX: u32 = 22;
+
+fn font_ready() -> Result<(), PlotError> {
+    static R: OnceLock<Result<(), String>> = OnceLock::new();
+    R.get_or_init(|| {
+        register_font(FAMILY, FontStyle::Normal, FONT).map_err(|_| "not a TrueType font".into())
+    })
+    .clone()
+    .map_err(PlotError::Font)
+}
+
+fn draw_err<E: std::fmt::Display>(e: E) -> PlotError {
+    PlotError::Draw(e.to_string())
+}
+
+/// Data bounds `(x0, x1, y0, y1)` of a panel.
+fn bounds(p: &Panel) -> Result<(f64, f64, f64, f64), PlotError> {
+    let empty = || PlotError::EmptyPanel {
+        title: p.title.clone(),
+    };
+    let minmax = |it: &mut dyn Iterator<Item = f64>| {
+        it.filter(|v| v.is_finite())
+            .fold(None, |acc: Option<(f64, f64)>, v| match acc {
+                None => Some((v, v)),
+                Some((a, b)) => Some((a.min(v), b.max(v))),
+            })
+    };
+    let (x0, x1, y0, y1) = match &p.content {
+        Content::Series(series) => {
+            for s in series {
+                if let Style::Bars { width } = s.style {
+                    if !(width.is_finite() && width > 0.0) {
+                        return Err(PlotError::BinWidth {
+                            title: p.title.clone(),
+                            width,
+                        });
+                    }
+                }
+            }
+            let pts: Vec<(f64, f64)> = series
+                .iter()
+                .flat_map(|s| s.points.iter().copied())
+                .filter(|(x, y)| x.is_finite() && y.is_finite())
+                .collect();
+            let (mut x0, mut x1) = minmax(&mut pts.iter().map(|p| p.0)).ok_or_else(empty)?;
+            let (mut y0, mut y1) = minmax(&mut pts.iter().map(|p| p.1)).ok_or_else(empty)?;
+            for s in series {
+                if let Style::Bars { width } = s.style {
+                    x0 -= width / 2.0;
+                    x1 += width / 2.0;
+                    y0 = y0.min(0.0);
+                    y1 = y1.max(0.0);
+                }
+                for (l, h) in &s.band {
+                    for v in [l, h].into_iter().filter(|v| v.is_finite()) {
+                        y0 = y0.min(*v);
+                        y1 = y1.max(*v);
+                    }
+                }
+            }
+            (x0, x1, y0, y1)
+        }
+        Content::Bars { labels, values } => {
+            if labels.len() != values.len() {
+                return Err(PlotError::LabelCount {
+                    title: p.title.clone(),
+                    labels: labels.len(),
+                    values: values.len(),
+                });
+            }
+            let (a, b) = minmax(&mut values.iter().copied()).ok_or_else(empty)?;
+            (a.min(0.0), b.max(0.0), 0.0, 0.0)
+        }
+        Content::Intervals(rows) => {
+            let (a, b) = minmax(&mut rows.iter().flat_map(|r| [r.low, r.high, r.point]))
+                .ok_or_else(empty)?;
+            (a, b, 0.0, 0.0)
+        }
+    };
+    let pad = |a: f64, b: f64| {
+        let d = if b > a {
+            (b - a) * 0.05
+        } else {
+            a.abs().max(1.0) * 0.05
+        };
+        (a - d, b + d)
+    };
+    let (x0, x1) = if matches!(p.content, Content::Series(_)) && x1 > x0 {
+        (x0, x1)
+    } else {
+        pad(x0, x1)
+    };
+    let (y0, y1) = p.y_range.unwrap_or_else(|| pad(y0, y1));
+    Ok((x0, x1, y0, y1))
+}
 
 impl Figure {
     /// An empty figure with a title and 480 x 360 panels.
@@ -216,417 +422,475 @@ impl Figure {
         self
     }
 
-    /// Draws the figure.
-    pub fn render(&self) -> Result<RgbImage, PlotError> {
-        if self.panels.is_empty() {
-            return Err(PlotError::NoPanels);
-        }
+    fn grid(&self) -> (usize, usize) {
         let cols = if self.columns == 0 {
             self.panels.len()
         } else {
             self.columns.min(self.panels.len())
         };
-        let rows = self.panels.len().div_ceil(cols);
-        let top = if self.title.is_some() { TITLE_BAND } else { 0 };
-        let mut img = RgbImage::from_pixel(
-            self.panel_width * cols as u32,
-            top + self.panel_height * rows as u32,
-            WHITE,
-        );
-        if let Some(t) = &self.title {
-            let scale = if text_width(t, 2) + 10 <= img.width() {
-                2
-            } else {
-                1
-            };
-            let x = (img.width() as i64 - text_width(t, scale) as i64) / 2;
-            draw_text(&mut img, t, x, 7, scale, BLACK);
-        }
-        for (i, p) in self.panels.iter().enumerate() {
-            let ox = (i % cols) as u32 * self.panel_width;
-            let oy = top + (i / cols) as u32 * self.panel_height;
-            draw_panel(&mut img, p, ox, oy, self.panel_width, self.panel_height)?;
-        }
-        Ok(img)
+        (cols, self.panels.len().div_ceil(cols.max(1)))
     }
 
-    /// Draws the figure and writes it as PNG.
-    pub fn save_png(&self, path: &Path) -> Result<(), PlotError> {
+    fn cell_height(&self) -> u32 {
+        let rows = self.panels.iter().map(Panel::rows).max().unwrap_or(0) as u32;
+        self.panel_height.max(110 + ROW_PX * rows)
+    }
+
+    /// The names that get colours, in order of first appearance: series
+    /// names, bar panels' colour keys, interval rows.
+    fn color_names(&self) -> Vec<String> {
+        let mut names: Vec<String> = Vec::new();
+        let mut add = |n: &str| {
+            if !n.is_empty() && !names.iter().any(|x| x == n) {
+                names.push(n.to_string());
+            }
+        };
+        for p in &self.panels {
+            match &p.content {
+                Content::Series(s) => s.iter().for_each(|s| add(&s.name)),
+                Content::Bars { .. } => add(p.color_key.as_deref().unwrap_or("")),
+                Content::Intervals(r) => r.iter().for_each(|r| add(&r.label)),
+            }
+        }
+        names
+    }
+
+    /// The legend's entries: named series (interval rows and bar panels are
+    /// labelled on their axis).
+    fn legend(&self) -> Vec<(String, bool)> {
+        let mut out: Vec<(String, bool)> = Vec::new();
+        for p in &self.panels {
+            if let Content::Series(s) = &p.content {
+                for s in s.iter().filter(|s| !s.name.is_empty()) {
+                    if !out.iter().any(|(n, _)| *n == s.name) {
+                        out.push((s.name.clone(), matches!(s.style, Style::Bars { .. })));
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn legend_rows(&self, width: u32) -> Vec<Vec<(String, bool)>> {
+        let mut rows: Vec<Vec<(String, bool)>> = Vec::new();
+        let mut used = 0u32;
+        for e in self.legend() {
+            let w = 40 + 8 * e.0.chars().count() as u32;
+            match rows.last_mut() {
+                Some(r) if used + w <= width.saturating_sub(20) => {
+                    r.push(e);
+                    used += w;
+                }
+                _ => {
+                    rows.push(vec![e]);
+                    used = w;
+                }
+            }
+        }
+        rows
+    }
+
+    /// Size of the whole figure in pixels.
+    pub fn size(&self) -> (u32, u32) {
+        let (cols, rows) = self.grid();
+        let w = self.panel_width * cols as u32;
+        let top = if self.title.is_some() { TITLE_BAND } else { 0 };
+        let legend = self.legend_rows(w).len() as u32;
+        let legend_h = if legend > 0 {
+            8 + LEGEND_ROW * legend
+        } else {
+            0
+        };
+        (w, top + self.cell_height() * rows as u32 + legend_h)
+    }
+
+    fn color(&self, names: &[String], name: &str) -> RGBColor {
+        names
+            .iter()
+            .position(|n| n == name)
+            .map_or(PALETTE[0], |i| PALETTE[i % PALETTE.len()])
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), PlotError> {
+        if self.panels.is_empty() {
+            return Err(PlotError::NoPanels);
+        }
+        for p in &self.panels {
+            bounds(p)?;
+        }
+        font_ready()?;
+        root.fill(&WHITE).map_err(draw_err)?;
+        let (w, _) = self.size();
+        let (cols, rows) = self.grid();
+        let mut y = 0i32;
+        if let Some(t) = &self.title {
+            let size = if t.chars().count() as u32 * 11 + 20 <= w {
+                20
+            } else {
+                15
+            };
+            root.draw(&Text::new(
+                t.clone(),
+                (w as i32 / 2, TITLE_BAND as i32 / 2),
+                (FAMILY, size)
+                    .into_font()
+                    .color(&BLACK)
+                    .pos(Pos::new(HPos::Center, VPos::Center)),
+            ))
+            .map_err(draw_err)?;
+            y = TITLE_BAND as i32;
+        }
+        let names = self.color_names();
+        let ch = self.cell_height() as i32;
+        for (i, p) in self.panels.iter().enumerate() {
+            let (c, r) = ((i % cols) as i32, (i / cols) as i32);
+            let x0 = c * self.panel_width as i32;
+            let y0 = y + r * ch;
+            let area = root.clone().shrink((x0, y0), (self.panel_width, ch as u32));
+            self.draw_panel(root, &area, p, &names)?;
+        }
+        let ly = y + rows as i32 * ch + 8;
+        for (r, entries) in self.legend_rows(w).iter().enumerate() {
+            let total: i32 = entries
+                .iter()
+                .map(|e| 40 + 8 * e.0.chars().count() as i32)
+                .sum();
+            let mut x = (w as i32 - total).max(0) / 2;
+            let yy = ly + r as i32 * LEGEND_ROW as i32 + LEGEND_ROW as i32 / 2;
+            for (name, bars) in entries {
+                let col = self.color(&names, name);
+                if *bars {
+                    root.draw(&Rectangle::new(
+                        [(x, yy - 6), (x + 22, yy + 6)],
+                        col.mix(0.5).filled(),
+                    ))
+                    .map_err(draw_err)?;
+                } else {
+                    root.draw(&PathElement::new(
+                        vec![(x, yy), (x + 22, yy)],
+                        col.stroke_width(3),
+                    ))
+                    .map_err(draw_err)?;
+                }
+                root.draw(&Text::new(
+                    name.clone(),
+                    (x + 28, yy),
+                    (FAMILY, 14)
+                        .into_font()
+                        .color(&BLACK)
+                        .pos(Pos::new(HPos::Left, VPos::Center)),
+                ))
+                .map_err(draw_err)?;
+                x += 40 + 8 * name.chars().count() as i32;
+            }
+        }
+        root.present().map_err(draw_err)?;
+        Ok(())
+    }
+
+    fn draw_panel<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+        area: &DrawingArea<DB, Shift>,
+        p: &Panel,
+        names: &[String],
+    ) -> Result<(), PlotError> {
+        let (x0, x1, y0, y1) = bounds(p)?;
+        let labels = p.row_labels();
+        let n = labels.len();
+        let label_px = labels
+            .iter()
+            .map(|l| 7 * l.chars().count() as u32 + 14)
+            .max()
+            .unwrap_or(0);
+        let y_area = if n > 0 { label_px.max(30) } else { 62 };
+        let (ya, yb) = if n > 0 {
+            (-0.5, n as f64 - 0.5)
+        } else {
+            (y0, y1)
+        };
+        let title_size = if p.title.chars().count() as u32 * 9 + 20 <= self.panel_width {
+            16
+        } else {
+            13
+        };
+        let mut chart = ChartBuilder::on(area)
+            .caption(p.title.clone(), (FAMILY, title_size))
+            .margin(10)
+            .x_label_area_size(44)
+            .y_label_area_size(y_area)
+            .build_cartesian_2d(x0..x1, ya..yb)
+            .map_err(draw_err)?;
+        let tick = (FAMILY, 12).into_font();
+        let desc = (FAMILY, 14).into_font();
+        let mut mesh = chart.configure_mesh();
+        mesh.light_line_style(GRID)
+            .bold_line_style(GRID)
+            .label_style(tick.clone())
+            .axis_desc_style(desc)
+            .x_labels(6)
+            .x_desc(p.x_label.clone());
+        if n > 0 {
+            mesh.y_labels(0).disable_y_mesh();
+        } else {
+            mesh.y_labels(6).y_desc(p.y_label.clone());
+        }
+        mesh.draw().map_err(draw_err)?;
+
+        // row y for row i (top to bottom)
+        let row_y = |i: usize| (n - 1 - i) as f64;
+        match &p.content {
+            Content::Series(series) => {
+                for s in series {
+                    let col = self.color(names, &s.name);
+                    if !s.band.is_empty() {
+                        let pts: Vec<(f64, f64)> = s
+                            .points
+                            .iter()
+                            .zip(&s.band)
+                            .filter(|((x, _), (l, h))| {
+                                x.is_finite() && l.is_finite() && h.is_finite()
+                            })
+                            .map(|((x, _), (_, h))| (*x, *h))
+                            .chain(
+                                s.points
+                                    .iter()
+                                    .zip(&s.band)
+                                    .rev()
+                                    .filter(|((x, _), (l, h))| {
+                                        x.is_finite() && l.is_finite() && h.is_finite()
+                                    })
+                                    .map(|((x, _), (l, _))| (*x, *l)),
+                            )
+                            .collect();
+                        if pts.len() >= 3 {
+                            chart
+                                .draw_series(std::iter::once(Polygon::new(
+                                    pts,
+                                    col.mix(0.2).filled(),
+                                )))
+                                .map_err(draw_err)?;
+                        }
+                    }
+                    match s.style {
+                        Style::Line => {
+                            for run in s
+                                .points
+                                .split(|(x, y)| !(x.is_finite() && y.is_finite()))
+                                .filter(|r| !r.is_empty())
+                            {
+                                if run.len() == 1 {
+                                    chart
+                                        .draw_series(std::iter::once(Circle::new(
+                                            run[0],
+                                            3,
+                                            col.filled(),
+                                        )))
+                                        .map_err(draw_err)?;
+                                } else {
+                                    chart
+                                        .draw_series(LineSeries::new(
+                                            run.iter().copied(),
+                                            col.stroke_width(2),
+                                        ))
+                                        .map_err(draw_err)?;
+                                }
+                            }
+                        }
+                        Style::Bars { width } => {
+                            let fill = col.mix(if s.name.is_empty() { 1.0 } else { 0.45 });
+                            chart
+                                .draw_series(
+                                    s.points
+                                        .iter()
+                                        .filter(|(x, y)| x.is_finite() && y.is_finite())
+                                        .map(|&(x, y)| {
+                                            Rectangle::new(
+                                                [(x - width / 2.0, 0.0), (x + width / 2.0, y)],
+                                                fill.filled(),
+                                            )
+                                        }),
+                                )
+                                .map_err(draw_err)?;
+                        }
+                    }
+                }
+            }
+            Content::Bars { values, .. } => {
+                let col = self.color(names, p.color_key.as_deref().unwrap_or(""));
+                chart
+                    .draw_series(
+                        values
+                            .iter()
+                            .enumerate()
+                            .filter(|(_, v)| v.is_finite())
+                            .map(|(i, &v)| {
+                                let y = row_y(i);
+                                Rectangle::new([(0.0, y - 0.35), (v, y + 0.35)], col.filled())
+                            }),
+                    )
+                    .map_err(draw_err)?;
+                chart
+                    .draw_series(std::iter::once(PathElement::new(
+                        vec![(0.0, ya), (0.0, yb)],
+                        BLACK.stroke_width(1),
+                    )))
+                    .map_err(draw_err)?;
+            }
+            Content::Intervals(rows) => {
+                for (i, r) in rows.iter().enumerate() {
+                    let col = self.color(names, &r.label);
+                    let y = row_y(i);
+                    if r.low.is_finite() && r.high.is_finite() {
+                        chart
+                            .draw_series(std::iter::once(Rectangle::new(
+                                [(r.low, y - 0.3), (r.high, y + 0.3)],
+                                col.mix(0.75).filled(),
+                            )))
+                            .map_err(draw_err)?;
+                    }
+                    if r.point.is_finite() {
+                        chart
+                            .draw_series(std::iter::once(PathElement::new(
+                                vec![(r.point, y - 0.3), (r.point, y + 0.3)],
+                                BLACK.stroke_width(3),
+                            )))
+                            .map_err(draw_err)?;
+                    }
+                }
+            }
+        }
+        // row labels left of the plotting area, in the label area
+        for (i, l) in labels.iter().enumerate() {
+            let (px, py) = chart.backend_coord(&(x0, row_y(i)));
+            root.draw(&Text::new(
+                l.to_string(),
+                (px - 6, py),
+                tick.clone()
+                    .color(&BLACK)
+                    .pos(Pos::new(HPos::Right, VPos::Center)),
+            ))
+            .map_err(draw_err)?;
+        }
+        Ok(())
+    }
+
+    /// Draws the figure into an RGB image.
+    pub fn render(&self) -> Result<RgbImage, PlotError> {
+        if self.panels.is_empty() {
+            return Err(PlotError::NoPanels);
+        }
+        let (w, h) = self.size();
+        let mut buf = vec![0u8; w as usize * h as usize * 3];
+        {
+            let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+            self.draw(&root)?;
+        }
+        RgbImage::from_raw(w, h, buf).ok_or_else(|| PlotError::Draw("image buffer size".into()))
+    }
+
+    /// Draws the figure as SVG text.
+    pub fn render_svg(&self) -> Result<String, PlotError> {
+        if self.panels.is_empty() {
+            return Err(PlotError::NoPanels);
+        }
+        let mut s = String::new();
+        {
+            let root = SVGBackend::with_string(&mut s, self.size()).into_drawing_area();
+            self.draw(&root)?;
+        }
+        Ok(s)
+    }
+
+    /// The numbers behind the figure, one CSV line per drawn value:
+    /// `panel,series,x,label,y,low,high` (series: a series' name, or the
+    /// row label of bars and intervals; x: the point's x, or the row index;
+    /// low / high: a band's or an interval's ends, empty where none).
+    pub fn to_csv(&self) -> String {
+        let mut o = String::from("panel,series,x,label,y,low,high\n");
+        let q = |s: &str| {
+            if s.contains([',', '"', '\n']) {
+                format!("\"{}\"", s.replace('"', "\"\""))
+            } else {
+                s.to_string()
+            }
+        };
+        let f = |v: f64| {
+            if v.is_finite() {
+                format!("{v}")
+            } else {
+                String::new()
+            }
+        };
+        for p in &self.panels {
+            match &p.content {
+                Content::Series(series) => {
+                    for s in series {
+                        for (i, &(x, y)) in s.points.iter().enumerate() {
+                            let (l, h) = s.band.get(i).copied().unwrap_or((f64::NAN, f64::NAN));
+                            let _ = writeln!(
+                                o,
+                                "{},{},{},,{},{},{}",
+                                q(&p.title),
+                                q(&s.name),
+                                f(x),
+                                f(y),
+                                f(l),
+                                f(h)
+                            );
+                        }
+                    }
+                }
+                Content::Bars { labels, values } => {
+                    for (i, (l, v)) in labels.iter().zip(values).enumerate() {
+                        let _ = writeln!(
+                            o,
+                            "{},{},{i},{},{},,",
+                            q(&p.title),
+                            q(p.color_key.as_deref().unwrap_or("")),
+                            q(l),
+                            f(*v)
+                        );
+                    }
+                }
+                Content::Intervals(rows) => {
+                    for (i, r) in rows.iter().enumerate() {
+                        let _ = writeln!(
+                            o,
+                            "{},{},{i},{},{},{},{}",
+                            q(&p.title),
+                            q(&r.label),
+                            q(&r.label),
+                            f(r.point),
+                            f(r.low),
+                            f(r.high)
+                        );
+                    }
+                }
+            }
+        }
+        o
+    }
+
+    /// Writes the figure as `path` (PNG), with the SVG and the CSV of its
+    /// numbers beside it (`path` with the extensions `svg` and `csv`);
+    /// returns the three files.
+    pub fn save(&self, path: &Path) -> Result<Vec<PathBuf>, PlotError> {
         let img = self.render()?;
         img.save_with_format(path, image::ImageFormat::Png)
             .map_err(|source| PlotError::Write {
                 path: path.into(),
                 source,
-            })
-    }
-}
-
-/// Data bounds of a panel: x range, y range, and whether x is categorical.
-fn bounds(p: &Panel) -> Result<(f64, f64, f64, f64), PlotError> {
-    let empty = || PlotError::EmptyPanel {
-        title: p.title.clone(),
-    };
-    let finite_minmax = |it: &mut dyn Iterator<Item = f64>| {
-        it.filter(|v| v.is_finite())
-            .fold(None, |acc: Option<(f64, f64)>, v| match acc {
-                None => Some((v, v)),
-                Some((a, b)) => Some((a.min(v), b.max(v))),
-            })
-    };
-    match &p.content {
-        Content::Lines(series) => {
-            let pts = || {
-                series
-                    .iter()
-                    .flat_map(|s| s.points.iter())
-                    .filter(|(x, y)| x.is_finite() && y.is_finite())
-            };
-            let (x0, x1) = finite_minmax(&mut pts().map(|p| p.0)).ok_or_else(empty)?;
-            let (y0, y1) = finite_minmax(&mut pts().map(|p| p.1)).ok_or_else(empty)?;
-            Ok((x0, x1, y0, y1))
+            })?;
+        let svg = path.with_extension("svg");
+        let csv = path.with_extension("csv");
+        for (p, text) in [(&svg, self.render_svg()?), (&csv, self.to_csv())] {
+            std::fs::write(p, text).map_err(|source| PlotError::Io {
+                path: p.clone(),
+                source,
+            })?;
         }
-        Content::Bars { labels, values } => {
-            if labels.len() != values.len() {
-                return Err(PlotError::LabelCount {
-                    title: p.title.clone(),
-                    labels: labels.len(),
-                    values: values.len(),
-                });
-            }
-            let (y0, y1) = finite_minmax(&mut values.iter().copied()).ok_or_else(empty)?;
-            Ok((-0.5, values.len() as f64 - 0.5, y0.min(0.0), y1.max(0.0)))
-        }
-        Content::Histogram {
-            start,
-            width,
-            values,
-        } => {
-            if !(width.is_finite() && *width > 0.0) {
-                return Err(PlotError::BinWidth {
-                    title: p.title.clone(),
-                    width: *width,
-                });
-            }
-            let (y0, y1) = finite_minmax(&mut values.iter().copied()).ok_or_else(empty)?;
-            Ok((
-                *start,
-                start + width * values.len() as f64,
-                y0.min(0.0),
-                y1.max(0.0),
-            ))
-        }
-    }
-}
-
-/// Tick positions at a 1-2-5 step covering `[lo, hi]`, and the decimals to print.
-fn ticks(lo: f64, hi: f64, target: usize) -> (Vec<f64>, usize) {
-    let span = (hi - lo).max(1e-12);
-    let raw = span / target.max(1) as f64;
-    let mag = 10f64.powf(raw.log10().floor());
-    let step = [1.0, 2.0, 5.0, 10.0]
-        .iter()
-        .map(|m| m * mag)
-        .find(|s| *s >= raw)
-        .unwrap_or(10.0 * mag);
-    let first = (lo / step).ceil();
-    let mut out = vec![];
-    let mut i = first;
-    while i * step <= hi + step * 1e-9 {
-        out.push(i * step);
-        i += 1.0;
-    }
-    let decimals = if step >= 1.0 {
-        0
-    } else {
-        (-step.log10()).ceil() as usize
-    };
-    (out, decimals)
-}
-
-fn fmt_tick(v: f64, decimals: usize) -> String {
-    let v = if v.abs() < 1e-12 { 0.0 } else { v };
-    let a = v.abs();
-    if a != 0.0 && !(1e-4..1e6).contains(&a) {
-        format!("{v:.1e}")
-    } else {
-        format!("{v:.decimals$}")
-    }
-}
-
-fn draw_panel(
-    img: &mut RgbImage,
-    p: &Panel,
-    ox: u32,
-    oy: u32,
-    w: u32,
-    h: u32,
-) -> Result<(), PlotError> {
-    let (mut x0, mut x1, mut y0, mut y1) = bounds(p)?;
-    if x1 <= x0 {
-        x0 -= 0.5;
-        x1 += 0.5;
-    }
-    if y1 <= y0 {
-        let d = if y0 == 0.0 { 1.0 } else { y0.abs() * 0.1 };
-        y0 -= d;
-        y1 += d;
-    }
-    if matches!(p.content, Content::Lines(_)) {
-        let pad = (y1 - y0) * 0.05;
-        y0 -= pad;
-        y1 += pad;
-    } else {
-        y1 += (y1 - y0) * 0.05;
-    }
-    let (left, right, top, bottom) = (66i64, 14i64, 30i64, 44i64);
-    let (px0, py0) = (ox as i64 + left, oy as i64 + top);
-    let (pw, ph) = (w as i64 - left - right, h as i64 - top - bottom);
-    let sx = |x: f64| px0 as f64 + (x - x0) / (x1 - x0) * pw as f64;
-    let sy = |y: f64| (py0 + ph) as f64 - (y - y0) / (y1 - y0) * ph as f64;
-
-    // title
-    let scale = if text_width(&p.title, 2) as i64 <= w as i64 - 10 {
-        2
-    } else {
-        1
-    };
-    let tx = ox as i64 + (w as i64 - text_width(&p.title, scale) as i64) / 2;
-    draw_text(img, &p.title, tx, oy as i64 + 6, scale, BLACK);
-
-    // y grid and ticks
-    let (yt, yd) = ticks(y0, y1, 5);
-    for v in &yt {
-        let y = sy(*v).round() as i64;
-        hline(img, px0, px0 + pw, y, GRID);
-        let s = fmt_tick(*v, yd);
-        draw_text(img, &s, px0 - 4 - text_width(&s, 1) as i64, y - 4, 1, BLACK);
-    }
-    // x ticks
-    match &p.content {
-        Content::Bars { labels, .. } => {
-            let widest = labels.iter().map(|l| text_width(l, 1)).max().unwrap_or(8) as i64 + 6;
-            let per = (pw / labels.len().max(1) as i64).max(1);
-            let every = ((widest + per - 1) / per).max(1) as usize;
-            for (i, l) in labels.iter().enumerate().step_by(every) {
-                let x = sx(i as f64).round() as i64;
-                vline(img, x, py0 + ph, py0 + ph + 3, BLACK);
-                draw_text(
-                    img,
-                    l,
-                    x - text_width(l, 1) as i64 / 2,
-                    py0 + ph + 6,
-                    1,
-                    BLACK,
-                );
-            }
-        }
-        _ => {
-            let (xt, xd) = ticks(x0, x1, 6);
-            for v in &xt {
-                let x = sx(*v).round() as i64;
-                vline(img, x, py0, py0 + ph, GRID);
-                vline(img, x, py0 + ph, py0 + ph + 3, BLACK);
-                let s = fmt_tick(*v, xd);
-                draw_text(
-                    img,
-                    &s,
-                    x - text_width(&s, 1) as i64 / 2,
-                    py0 + ph + 6,
-                    1,
-                    BLACK,
-                );
-            }
-        }
-    }
-
-    // data
-    match &p.content {
-        Content::Bars { values, .. } => {
-            let half = (pw as f64 / values.len() as f64 * 0.4).max(0.5);
-            for (i, v) in values.iter().enumerate().filter(|(_, v)| v.is_finite()) {
-                let xc = sx(i as f64);
-                fill_rect(
-                    img,
-                    xc - half,
-                    sy(*v),
-                    xc + half,
-                    sy(0.0f64.max(y0)),
-                    PALETTE[0],
-                );
-            }
-        }
-        Content::Histogram {
-            start,
-            width,
-            values,
-        } => {
-            for (i, v) in values.iter().enumerate().filter(|(_, v)| v.is_finite()) {
-                let a = sx(start + width * i as f64);
-                let b = sx(start + width * (i + 1) as f64);
-                // keep a 1-pixel gap between wide bins, none between narrow ones
-                let b = if b - a > 3.0 { b - 1.0 } else { b };
-                fill_rect(img, a, sy(*v), b, sy(0.0f64.max(y0)), PALETTE[0]);
-            }
-        }
-        Content::Lines(series) => {
-            for (si, s) in series.iter().enumerate() {
-                let c = PALETTE[si % PALETTE.len()];
-                let mut prev: Option<(f64, f64)> = None;
-                for &(x, y) in &s.points {
-                    if !(x.is_finite() && y.is_finite()) {
-                        prev = None;
-                        continue;
-                    }
-                    let q = (sx(x), sy(y));
-                    match prev {
-                        Some(a) => line(img, a, q, c),
-                        // a lone point still shows
-                        None => fill_rect(img, q.0 - 1.0, q.1 - 1.0, q.0 + 1.0, q.1 + 1.0, c),
-                    }
-                    prev = Some(q);
-                }
-            }
-            // legend, top right
-            let named: Vec<_> = series
-                .iter()
-                .enumerate()
-                .filter(|(_, s)| !s.name.is_empty())
-                .collect();
-            if !named.is_empty() {
-                let lw = named
-                    .iter()
-                    .map(|(_, s)| text_width(&s.name, 1))
-                    .max()
-                    .unwrap() as i64
-                    + 24;
-                let lx = px0 + pw - lw - 4;
-                for (row, (si, s)) in named.iter().enumerate() {
-                    let ly = py0 + 6 + row as i64 * 12;
-                    let c = PALETTE[si % PALETTE.len()];
-                    fill_rect(
-                        img,
-                        lx as f64,
-                        ly as f64 + 3.0,
-                        lx as f64 + 14.0,
-                        ly as f64 + 5.0,
-                        c,
-                    );
-                    draw_text(img, &s.name, lx + 18, ly, 1, BLACK);
-                }
-            }
-        }
-    }
-
-    // axes frame
-    hline(img, px0, px0 + pw, py0 + ph, BLACK);
-    vline(img, px0, py0, py0 + ph, BLACK);
-    // axis labels
-    let xl = ox as i64 + left + (pw - text_width(&p.x_label, 1) as i64) / 2;
-    draw_text(img, &p.x_label, xl, py0 + ph + 20, 1, BLACK);
-    let yl = py0 + (ph + text_width(&p.y_label, 1) as i64) / 2;
-    draw_text_vertical(img, &p.y_label, ox as i64 + 6, yl, BLACK);
-    Ok(())
-}
-
-fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
-    if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
-        img.put_pixel(x as u32, y as u32, c);
-    }
-}
-
-fn hline(img: &mut RgbImage, x0: i64, x1: i64, y: i64, c: Rgb<u8>) {
-    for x in x0..=x1 {
-        put(img, x, y, c);
-    }
-}
-
-fn vline(img: &mut RgbImage, x: i64, y0: i64, y1: i64, c: Rgb<u8>) {
-    for y in y0.min(y1)..=y0.max(y1) {
-        put(img, x, y, c);
-    }
-}
-
-fn fill_rect(img: &mut RgbImage, x0: f64, y0: f64, x1: f64, y1: f64, c: Rgb<u8>) {
-    let (xa, xb) = (x0.min(x1).round() as i64, x0.max(x1).round() as i64);
-    let (ya, yb) = (y0.min(y1).round() as i64, y0.max(y1).round() as i64);
-    for y in ya..=yb {
-        for x in xa..=xb {
-            put(img, x, y, c);
-        }
-    }
-}
-
-/// A 2-pixel-wide line (Bresenham, doubled vertically).
-fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), c: Rgb<u8>) {
-    let (mut x, mut y) = (a.0.round() as i64, a.1.round() as i64);
-    let (x1, y1) = (b.0.round() as i64, b.1.round() as i64);
-    let (dx, dy) = ((x1 - x).abs(), -(y1 - y).abs());
-    let (stx, sty) = (if x < x1 { 1 } else { -1 }, if y < y1 { 1 } else { -1 });
-    let mut err = dx + dy;
-    loop {
-        put(img, x, y, c);
-        put(img, x, y + 1, c);
-        if x == x1 && y == y1 {
-            break;
-        }
-        let e2 = 2 * err;
-        if e2 >= dy {
-            err += dy;
-            x += stx;
-        }
-        if e2 <= dx {
-            err += dx;
-            y += sty;
-        }
-    }
-}
-
-fn glyph(ch: char) -> [u8; 8] {
-    font8x8::BASIC_FONTS
-        .get(ch)
-        .or_else(|| font8x8::BASIC_FONTS.get('?'))
-        .unwrap_or([0; 8])
-}
-
-/// Width in pixels of `s` drawn at `scale` (8 pixels per character).
-pub fn text_width(s: &str, scale: u32) -> u32 {
-    s.chars().count() as u32 * 8 * scale
-}
-
-fn draw_text(img: &mut RgbImage, s: &str, x: i64, y: i64, scale: u32, c: Rgb<u8>) {
-    let sc = scale as i64;
-    for (i, ch) in s.chars().enumerate() {
-        let g = glyph(ch);
-        for (row, bits) in g.iter().enumerate() {
-            for col in 0..8 {
-                if bits >> col & 1 == 1 {
-                    for dy in 0..sc {
-                        for dx in 0..sc {
-                            put(
-                                img,
-                                x + (i as i64 * 8 + col) * sc + dx,
-                                y + row as i64 * sc + dy,
-                                c,
-                            );
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// Text rotated 90 degrees counter-clockwise, starting at the bottom (`y`).
-fn draw_text_vertical(img: &mut RgbImage, s: &str, x: i64, y: i64, c: Rgb<u8>) {
-    for (i, ch) in s.chars().enumerate() {
-        let g = glyph(ch);
-        for (row, bits) in g.iter().enumerate() {
-            for col in 0..8i64 {
-                if bits >> col & 1 == 1 {
-                    put(img, x + row as i64, y - (i as i64 * 8 + col), c);
-                }
-            }
-        }
+        Ok(vec![path.to_path_buf(), svg, csv])
     }
 }
 
@@ -634,17 +898,13 @@ fn draw_text_vertical(img: &mut RgbImage, s: &str, x: i64, y: i64, c: Rgb<u8>) {
 mod tests {
     use super::*;
 
-    #[test]
-    fn tick_steps() {
-        assert_eq!(
-            ticks(0.0, 10.0, 5),
-            (vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0], 0)
-        );
-        let (t, d) = ticks(0.0, 0.3, 5);
-        assert_eq!((t.len(), d), (4, 1)); // step 0.1
-        let (t, d) = ticks(0.0, 0.08, 4);
-        assert_eq!((t.len(), d), (5, 2)); // step 0.02
-        assert_eq!(fmt_tick(0.05, 2), "0.05");
+    fn coloured(img: &RgbImage, x: u32, y0: u32, y1: u32) -> usize {
+        (y0..y1)
+            .filter(|&y| {
+                let c = img.get_pixel(x, y).0;
+                c[0] != c[1] || c[1] != c[2]
+            })
+            .count()
     }
 
     #[test]
@@ -652,25 +912,82 @@ mod tests {
         let fig = Figure {
             title: None,
             columns: 0,
-            panel_width: 200,
-            panel_height: 150,
-            panels: vec![Panel::bars(
+            panel_width: 300,
+            panel_height: 200,
+            panels: vec![Panel::lines(
                 "",
                 "",
                 "",
-                vec!["a".into(), "b".into()],
-                vec![0.0, 4.0],
+                vec![Series::new("", vec![(0.0, 0.0), (1.0, 4.0)]).as_bars(0.8)],
             )],
         };
         let img = fig.render().unwrap();
-        let blue = |x: u32| {
-            (0..150)
-                .filter(|&y| *img.get_pixel(x, y) == PALETTE[0])
-                .count()
+        assert_eq!((img.width(), img.height()), (300, 200));
+        // the tall bar (x 1) is right of the middle, the zero bar left of it
+        let left: usize = (60..150).map(|x| coloured(&img, x, 0, 200)).sum();
+        let right: usize = (160..290).map(|x| coloured(&img, x, 0, 200)).sum();
+        assert!(left < 300, "a zero bar is (almost) flat: {left}");
+        assert!(right > 3000, "the tall bar is tall: {right}");
+    }
+
+    #[test]
+    fn legend_below_the_panels_and_text_anti_aliased() {
+        let fig = Figure::new("title").with_panel(Panel::lines(
+            "p",
+            "x",
+            "y",
+            vec![
+                Series::new("alpha", vec![(0.0, 0.0), (1.0, 1.0)]),
+                Series::new("beta", vec![(0.0, 1.0), (1.0, 0.0)]),
+            ],
+        ));
+        let (w, h) = fig.size();
+        assert_eq!((w, h), (480, TITLE_BAND + 360 + 8 + LEGEND_ROW));
+        let img = fig.render().unwrap();
+        // the legend band holds both colours' swatches, below the panel
+        let band = TITLE_BAND + 360..h;
+        let has = |c: RGBColor| {
+            band.clone()
+                .any(|y| (0..w).any(|x| img.get_pixel(x, y).0 == [c.0, c.1, c.2]))
         };
-        // plot area x 66..186: bar "a" (height 0) around x 96, bar "b" around x 156
-        assert!(blue(96) <= 2, "a zero bar is (almost) flat");
-        assert!(blue(156) > 50, "the tall bar is tall");
+        assert!(has(PALETTE[0]) && has(PALETTE[1]));
+        // anti-aliased glyphs: grey levels between black and white in the title
+        let greys = (0..TITLE_BAND)
+            .flat_map(|y| (0..w).map(move |x| (x, y)))
+            .filter(|&(x, y)| {
+                let c = img.get_pixel(x, y).0;
+                c[0] == c[1] && c[1] == c[2] && c[0] > 20 && c[0] < 235
+            })
+            .count();
+        assert!(greys > 20, "{greys} grey pixels in the title");
+        let svg = fig.render_svg().unwrap();
+        assert!(svg.contains("<svg") && svg.contains("alpha"));
+    }
+
+    #[test]
+    fn csv_holds_every_value() {
+        let fig = Figure::new("f")
+            .with_panel(Panel::intervals(
+                "IQM",
+                "HNS",
+                vec![Interval {
+                    label: "mtro, 2".into(),
+                    point: 1.5,
+                    low: 1.0,
+                    high: 2.0,
+                }],
+            ))
+            .with_panel(Panel::lines(
+                "profile",
+                "tau",
+                "fraction",
+                vec![Series::new("s", vec![(0.0, 1.0)]).with_band(vec![(0.9, 1.0)])],
+            ));
+        assert_eq!(
+            fig.to_csv(),
+            "panel,series,x,label,y,low,high\nIQM,\"mtro, 2\",0,\"mtro, 2\",1.5,1,2\n\
+             profile,s,0,,1,0.9,1\n"
+        );
     }
 
     #[test]

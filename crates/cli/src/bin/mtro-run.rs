@@ -33,7 +33,7 @@ fn main() {
 
 fn real_main(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Some(Command::Report(r)) => exec::report(&r.dirs, &r.out, r.plot),
+        Some(Command::Report(r)) => exec::report(&r.dirs, &r.out, r.plot, &r.summary.options()),
         None => {
             let stop = Arc::new(AtomicBool::new(false));
             let flag = stop.clone();

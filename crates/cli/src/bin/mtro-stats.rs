@@ -275,8 +275,11 @@ fn plot(s: &OfflineStats, out: &Path, kappa: f64) -> Result<()> {
             vec![0.0; k],
         );
     }
-    fig.save_png(out)
-        .with_context(|| format!("--out {}", out.display()))?;
-    eprintln!("mtro-stats: wrote {}", out.display());
+    for f in fig
+        .save(out)
+        .with_context(|| format!("--out {}", out.display()))?
+    {
+        eprintln!("mtro-stats: wrote {}", f.display());
+    }
     Ok(())
 }

@@ -6,6 +6,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use mtro::StrategyParams;
 use mtro_engine::Sampling;
 
+use super::summary::ReportFlags;
 use super::work::Shard;
 
 /// Default weights file (the converted release checkpoint, see `weights/README.md`).
@@ -50,9 +51,12 @@ pub struct ReportArgs {
     /// Folder for the merged episodes.jsonl, run.json, summary.json and summary.md.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Also draw scores.png and hns.png into OUT/plots.
+    /// Also draw the summary's charts into OUT/plots (PNG, SVG and CSV).
     #[arg(long)]
     pub plot: bool,
+    /// The summary's statistics.
+    #[command(flatten)]
+    pub summary: ReportFlags,
 }
 
 /// Size of a `--weights random` model.
@@ -169,9 +173,12 @@ pub struct RunArgs {
     /// Dump the exact 84x84 model frames of episodes 0..N as PNG into DIR/frames/GAME-STRATEGY-EPISODE/STEP.png.
     #[arg(long, default_value_t = 0, value_name = "N")]
     pub dump_frames: u64,
-    /// Draw PNG charts into DIR/plots: scores per episode, HNS bars, target-return distributions.
+    /// Draw charts into DIR/plots (PNG, SVG and the numbers as CSV): scores, HNS, rliable's interval estimates and performance profiles, the paper's Figures 2 and 3, target returns.
     #[arg(long)]
     pub plot: bool,
+    /// The summary's statistics.
+    #[command(flatten)]
+    pub summary: ReportFlags,
     /// MGDT's expert weight kappa (mgdt, mtro-no-derd).
     #[arg(long, default_value_t = StrategyParams::default().kappa)]
     pub kappa: f64,

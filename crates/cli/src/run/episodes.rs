@@ -43,6 +43,13 @@ pub struct EpisodeRecord {
     pub fallback_steps: u64,
     /// Wall time from reset to the last step, in seconds.
     pub wall_time_s: f64,
+    /// BARP's alpha of the episode (set after step l; `null` without BARP
+    /// or for an episode of at most l steps).
+    #[serde(default)]
+    pub alpha: Option<f64>,
+    /// The KL that alpha came from (`null` where alpha is).
+    #[serde(default)]
+    pub kl: Option<f64>,
 }
 
 /// A work item's identity: (game, strategy, episode index).
@@ -207,6 +214,8 @@ mod tests {
             capped: false,
             fallback_steps: 0,
             wall_time_s: 0.5,
+            alpha: None,
+            kl: None,
         }
     }
 

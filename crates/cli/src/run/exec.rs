@@ -192,6 +192,8 @@ impl Progress {
 struct EpisodeAcc {
     fallback_steps: u64,
     rewards: Vec<f32>,
+    /// BARP's (alpha, kl) once set.
+    barp: Option<(f64, f64)>,
 }
 
 /// What the agent wrapper and the episode callback share within a group.
@@ -199,7 +201,6 @@ struct GroupState {
     slot_episode: Vec<Option<u64>>,
     live: HashMap<u64, EpisodeAcc>,
     gif_episodes: BTreeSet<u64>,
-    target_episode: Option<u64>,
     target: Option<TargetTrace>,
     progress: Progress,
     fallback_logged: bool,
@@ -245,15 +246,14 @@ impl rollout::Agent for RunAgent {
         let mut st = self.state.borrow_mut();
         let st = &mut *st;
         for (v, d) in batch.iter().zip(self.inner.last_decisions()) {
-            if d.target.fallback {
-                if let Some(acc) = st.live.get_mut(&v.episode_index) {
-                    acc.fallback_steps += 1;
+            if let Some(acc) = st.live.get_mut(&v.episode_index) {
+                acc.fallback_steps += u64::from(d.target.fallback);
+                if let (Some(a), Some(k)) = (d.target.alpha, d.target.kl) {
+                    acc.barp = Some((a, k));
                 }
             }
-            if st.target_episode == Some(v.episode_index) {
-                if let Some(t) = st.target.as_mut() {
-                    t.push(v.step, &d.target.p_target, d.target_return);
-                }
+            if let Some(t) = st.target.as_mut() {
+                t.push(v.episode_index, v.step, &d.target, d.target_return);
             }
         }
         st.progress.add_steps(batch.len() as u64);
@@ -822,13 +822,13 @@ pub fn run(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<Outcome> {
             slot_episode: Vec::new(),
             live: HashMap::new(),
             gif_episodes: record.gif_episodes.clone(),
-            target_episode: args.plot.then_some(group[0].episode),
             target: args.plot.then(|| TargetTrace {
                 game: game.name.into(),
                 strategy: kind.name().into(),
                 episode: group[0].episode,
                 return_min: engine.return_grid().return_min,
                 barp_steps: params.barp_steps,
+                offline: stats.get(game.name).map(|(_, s)| s.n.clone()),
                 ..TargetTrace::default()
             }),
             progress: Progress::new(label.clone(), group.len() as u64, tty),
@@ -872,6 +872,8 @@ pub fn run(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<Outcome> {
                 capped: res.capped,
                 fallback_steps: acc.fallback_steps,
                 wall_time_s: res.wall_time.as_secs_f64(),
+                alpha: acc.barp.map(|b| b.0),
+                kl: acc.barp.map(|b| b.1),
             };
             log_file.append(&rec)?;
             state.borrow_mut().progress.episode_done(&rec);
@@ -915,17 +917,10 @@ pub fn run(args: &RunArgs, stop: Arc<AtomicBool>) -> Result<Outcome> {
     }
 
     let all_records = episodes::read_log(&log_path)?.records;
-    let s = summary::build(&all_records, &run_settings);
+    let s = summary::build(&all_records, &run_settings, &args.summary.options());
     write_summary(&out, &s)?;
     if args.plot {
-        let dir = out.join("plots");
-        let mut written = charts::save_summary_charts(&dir, &all_records, &s)?;
-        for t in &targets {
-            let p = dir.join(format!("target-returns-{}-{}.png", t.game, t.strategy));
-            t.save(&p)?;
-            written.push(p);
-        }
-        for p in written {
+        for p in charts::save_charts(&out.join("plots"), &all_records, &s, &targets)? {
             eprintln!("mtro-run: wrote {}", p.display());
         }
     }
@@ -965,7 +960,12 @@ pub fn write_summary(out: &Path, s: &summary::Summary) -> Result<()> {
 /// (identical duplicates once, conflicting ones an error), checks that they
 /// were run with the same settings, and writes OUT/episodes.jsonl (merged,
 /// sorted), OUT/run.json and the summary.
-pub fn report(dirs: &[PathBuf], out: &Path, plot: bool) -> Result<()> {
+pub fn report(
+    dirs: &[PathBuf],
+    out: &Path,
+    plot: bool,
+    options: &summary::ReportOptions,
+) -> Result<()> {
     let mut sources = Vec::new();
     let mut merged_settings: Option<(PathBuf, RunSettings)> = None;
     for d in dirs {
@@ -1048,10 +1048,10 @@ pub fn report(dirs: &[PathBuf], out: &Path, plot: bool) -> Result<()> {
         &out.join(RUN_FILE),
         serde_json::to_string_pretty(&rf)?.as_bytes(),
     )?;
-    let s = summary::build(&records, &settings);
+    let s = summary::build(&records, &settings, options);
     write_summary(out, &s)?;
     if plot {
-        for p in charts::save_summary_charts(&out.join("plots"), &records, &s)? {
+        for p in charts::save_charts(&out.join("plots"), &records, &s, &[])? {
             eprintln!("mtro-run report: wrote {}", p.display());
         }
     }

@@ -1,7 +1,10 @@
-//! The MTRO paper's published raw scores (mean and std over 50 trials, 39
-//! games, five strategies) and its IQM of human-normalized scores, embedded
-//! from `crates/cli/data/paper-scores.tsv` (a copy of the project's table),
-//! so the summary can print the published number next to each measured one.
+//! The MTRO paper's published numbers: its Table 1 raw scores (mean and std
+//! over 50 trials, 39 games, five strategies) and IQM of human-normalized
+//! scores, embedded from `crates/cli/data/paper-scores.tsv` (a copy of the
+//! project's table), and its Table 3 counts of games improved / declined by
+//! more than 10% against Multi-Game DT, embedded from
+//! `crates/cli/data/paper-table3.tsv`; so the summary can print the
+//! published number next to each measured one. They are never recomputed.
 
 use std::collections::BTreeMap;
 use std::sync::OnceLock;
@@ -9,6 +12,74 @@ use std::sync::OnceLock;
 use rollout::games::{self, Game};
 
 const PAPER_TSV: &str = include_str!("../../data/paper-scores.tsv");
+const TABLE3_TSV: &str = include_str!("../../data/paper-table3.tsv");
+
+/// One row of the paper's Table 3, as published: of its 39 games, those on
+/// which the strategy's per-game IQM is more than 10% above / below
+/// Multi-Game DT's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Table3 {
+    /// Games improved by more than 10%.
+    pub improved: usize,
+    /// Games declined by more than 10%.
+    pub declined: usize,
+}
+
+fn parse_table3() -> Result<BTreeMap<&'static str, Table3>, String> {
+    let mut out = BTreeMap::new();
+    let mut header = false;
+    for (i, line) in TABLE3_TSV.lines().enumerate() {
+        if line.starts_with('#') || line.trim().is_empty() {
+            continue;
+        }
+        let cols: Vec<&str> = line.split('\t').collect();
+        if !header {
+            if cols != ["strategy", "improved", "declined"] {
+                return Err(format!("line {}: header {cols:?}", i + 1));
+            }
+            header = true;
+            continue;
+        }
+        let [name, imp, dec] = cols[..] else {
+            return Err(format!(
+                "line {}: {} columns, expected 3",
+                i + 1,
+                cols.len()
+            ));
+        };
+        let (strategy, _) = STRATEGY_COLUMNS
+            .iter()
+            .find(|(s, _)| *s == name)
+            .ok_or_else(|| format!("line {}: unknown strategy {name:?}", i + 1))?;
+        let n = |v: &str| {
+            v.parse::<usize>()
+                .map_err(|_| format!("line {}: {v:?} is not a count", i + 1))
+        };
+        out.insert(
+            *strategy,
+            Table3 {
+                improved: n(imp)?,
+                declined: n(dec)?,
+            },
+        );
+    }
+    Ok(out)
+}
+
+/// The paper's published Table 3 row of `strategy` (`None` for `mgdt` and
+/// the strategies the paper does not have).
+///
+/// ```
+/// let t = mtro_cli::run::paper::table3("mtro").unwrap();
+/// assert_eq!((t.improved, t.declined), (14, 4));
+/// assert!(mtro_cli::run::paper::table3("mgdt").is_none());
+/// ```
+pub fn table3(strategy: &str) -> Option<Table3> {
+    static T: OnceLock<BTreeMap<&'static str, Table3>> = OnceLock::new();
+    T.get_or_init(|| parse_table3().unwrap_or_else(|e| panic!("embedded paper-table3.tsv: {e}")))
+        .get(strategy)
+        .copied()
+}
 
 /// The paper's strategies and their column prefixes in the table, in the
 /// table's order (Multi-Game DT, naive, MTRO without BARP, without DERD, MTRO).
@@ -166,5 +237,27 @@ mod tests {
         assert_eq!(t.iqm.len(), 5);
         // every game has a human score (so HNS exists for the whole table)
         assert!(t.games.iter().all(|g| g.human_score.is_some()));
+    }
+
+    #[test]
+    fn table3_as_published() {
+        let got: Vec<(&str, usize, usize)> = ["naive", "mtro-no-derd", "mtro-no-barp", "mtro"]
+            .iter()
+            .map(|s| {
+                let t = table3(s).unwrap();
+                (*s, t.improved, t.declined)
+            })
+            .collect();
+        assert_eq!(
+            got,
+            [
+                ("naive", 12, 7),
+                ("mtro-no-derd", 8, 12),
+                ("mtro-no-barp", 12, 9),
+                ("mtro", 14, 4)
+            ]
+        );
+        assert_eq!(table3("mgdt"), None);
+        assert_eq!(table3("notebook"), None);
     }
 }

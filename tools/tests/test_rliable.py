@@ -46,7 +46,11 @@ GAMES = ["Breakout", "Pong", "Asterix", "Boxing", "Seaquest"]
 STRATEGIES = ["mgdt", "naive", "mtro"]
 EPISODES = 12
 RUST_REPS = 4000
-RLIABLE_REPS = 20000
+# rliable's bootstrap is slow in Python (the probability of improvement runs
+# scipy's Mann-Whitney per game per replicate): fewer replicates there, which
+# the tolerance accounts for
+RLIABLE_REPS = 10000
+RLIABLE_REPS_POI = 4000
 SIGMAS = 4.5
 
 
@@ -146,13 +150,13 @@ AGGREGATES = {
 
 def tolerance(replicates: np.ndarray, q: float, granularity: float = 0.0) -> float:
     """4.5 standard errors of the difference of two bootstrap q-quantile
-    estimates (Rust: RUST_REPS replicates, rliable: RLIABLE_REPS), the
-    sparsity 1 / f(q) estimated from rliable's replicates."""
+    estimates (Rust: RUST_REPS replicates, rliable: as many as `replicates`
+    holds), the sparsity 1 / f(q) estimated from rliable's replicates."""
     d = 0.02
     lo, hi = np.percentile(replicates, [100 * max(q - d, 0), 100 * min(q + d, 1)])
     sparsity = (hi - lo) / (min(q + d, 1) - max(q - d, 0))
     se = lambda b: np.sqrt(q * (1 - q) / b) * sparsity  # noqa: E731
-    return SIGMAS * np.hypot(se(RUST_REPS), se(RLIABLE_REPS)) + granularity
+    return SIGMAS * np.hypot(se(RUST_REPS), se(len(replicates))) + granularity
 
 
 def check_interval(name: str, got: dict, point: float, lo: float, hi: float, reps: np.ndarray, gran: float = 0.0):
@@ -185,9 +189,9 @@ def test_probability_of_improvement_matches_rliable(report):
     for s in ("naive", "mtro"):
         assert poi[s]["over"] == "mgdt" and poi[s]["games"] == len(GAMES)
         np.random.seed(21)
-        points, cis = rly.get_interval_estimates({s: [hns[s], hns["mgdt"]]}, func, reps=RLIABLE_REPS)
+        points, cis = rly.get_interval_estimates({s: [hns[s], hns["mgdt"]]}, func, reps=RLIABLE_REPS_POI)
         np.random.seed(22)
-        reps = rly.StratifiedIndependentBootstrap(hns[s], hns["mgdt"]).apply(func, RLIABLE_REPS)[:, 0]
+        reps = rly.StratifiedIndependentBootstrap(hns[s], hns["mgdt"]).apply(func, RLIABLE_REPS_POI)[:, 0]
         # U / (n m) per game in steps of 1 / (2 n m) (ties count 1/2), averaged over the games
         gran = 1.0 / (2 * EPISODES * EPISODES * len(GAMES))
         check_interval(f"P({s} > mgdt)", poi[s], points[s][0], cis[s][0][0], cis[s][1][0], reps, gran)
@@ -204,15 +208,17 @@ def test_performance_profile_matches_rliable(report):
         want = rly.score_distributions(hns[s], taus)
         got = np.array([float(r["y"]) for r in mine])
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        # intervals at every 10th tau (rliable's profile is slow per replicate)
+        some = taus[::10]
         np.random.seed(31)
-        _, cis = rly.create_performance_profile({s: hns[s]}, taus, reps=RLIABLE_REPS)
+        _, cis = rly.create_performance_profile({s: hns[s]}, some, reps=RLIABLE_REPS)
         np.random.seed(32)
-        reps = rly.StratifiedBootstrap(hns[s]).apply(lambda x: rly.score_distributions(x, taus), RLIABLE_REPS)
+        reps = rly.StratifiedBootstrap(hns[s]).apply(lambda x: rly.score_distributions(x, some), RLIABLE_REPS)
         gran = 1.0 / (EPISODES * len(GAMES))  # a fraction of 60 episodes
-        for i in range(0, len(taus), 10):
-            for key, want_end, q in (("low", cis[s][0][i], 0.025), ("high", cis[s][1][i], 0.975)):
-                tol = tolerance(reps[:, i], q, gran)
-                got_end = float(mine[i][key])
+        for k, i in enumerate(range(0, len(taus), 10)):
+            for key, want_end, q in (("low", cis[s][0][k], 0.025), ("high", cis[s][1][k], 0.975)):
+                tol = tolerance(reps[:, k], q, gran)
+                got_end = float(mine[i][key]) if mine[i][key] else 0.0
                 assert abs(got_end - want_end) <= tol, f"{s} tau {taus[i]} {key}: {got_end} vs {want_end} (tol {tol})"
 
 

@@ -319,6 +319,20 @@ fn font_ready() -> Result<(), PlotError> {
     .map_err(PlotError::Font)
 }
 
+/// A tick label: at most 4 decimals, trailing zeros dropped ("20", "0.25").
+fn tick_label(v: f64) -> String {
+    if v != 0.0 && v.abs() < 1e-3 {
+        return format!("{v:.1e}");
+    }
+    let t = format!("{v:.4}");
+    let t = t.trim_end_matches('0').trim_end_matches('.');
+    if t == "-0" {
+        "0".into()
+    } else {
+        t.into()
+    }
+}
+
 fn draw_err<E: std::fmt::Display>(e: E) -> PlotError {
     PlotError::Draw(e.to_string())
 }
@@ -617,6 +631,7 @@ impl Figure {
         let mut chart = ChartBuilder::on(area)
             .caption(p.title.clone(), (FAMILY, title_size))
             .margin(10)
+            .margin_right(26)
             .x_label_area_size(44)
             .y_label_area_size(y_area)
             .build_cartesian_2d(x0..x1, ya..yb)
@@ -624,11 +639,13 @@ impl Figure {
         let tick = (FAMILY, 12).into_font();
         let desc = (FAMILY, 14).into_font();
         let mut mesh = chart.configure_mesh();
-        mesh.light_line_style(GRID)
+        mesh.light_line_style(TRANSPARENT)
             .bold_line_style(GRID)
             .label_style(tick.clone())
             .axis_desc_style(desc)
             .x_labels(6)
+            .x_label_formatter(&|v| tick_label(*v))
+            .y_label_formatter(&|v| tick_label(*v))
             .x_desc(p.x_label.clone());
         if n > 0 {
             mesh.y_labels(0).disable_y_mesh();
@@ -988,6 +1005,15 @@ mod tests {
             "panel,series,x,label,y,low,high\nIQM,\"mtro, 2\",0,\"mtro, 2\",1.5,1,2\n\
              profile,s,0,,1,0.9,1\n"
         );
+    }
+
+    #[test]
+    fn tick_labels() {
+        assert_eq!(tick_label(20.0), "20");
+        assert_eq!(tick_label(-20.0), "-20");
+        assert_eq!(tick_label(0.25), "0.25");
+        assert_eq!(tick_label(-0.00001), "-1.0e-5");
+        assert_eq!(tick_label(0.0), "0");
     }
 
     #[test]

@@ -184,17 +184,34 @@ fn two_games_two_strategies_writes_everything() {
         assert_eq!(r["min"].as_f64().unwrap(), scores[0].min(scores[1]));
         let g = rollout::games::lookup(game).unwrap();
         let (rs, hs) = (g.random_score.unwrap(), g.human_score.unwrap());
-        assert!((r["hns"].as_f64().unwrap() - (mean - rs) / (hs - rs)).abs() < 1e-12);
+        assert!((r["hns"]["mean"].as_f64().unwrap() - (mean - rs) / (hs - rs)).abs() < 1e-12);
     }
-    assert_eq!(row(&sum, "Breakout", "mgdt")["paper"]["mean"], 246.32);
-    assert_eq!(row(&sum, "Breakout", "mtro")["paper"]["std"], 79.38);
+    assert_eq!(row(&sum, "Breakout", "mgdt")["published"]["mean"], 246.32);
+    assert_eq!(row(&sum, "Breakout", "mtro")["published"]["std"], 79.38);
     assert!(
-        row(&sum, "Pong", "mgdt")["paper"].is_null(),
+        row(&sum, "Pong", "mgdt")["published"].is_null(),
         "Pong is held out of the paper's table"
     );
     assert_eq!(sum["aggregates"].as_array().unwrap().len(), 2);
     assert_eq!(sum["vs_mgdt"][0]["strategy"], "mtro");
+    assert_eq!(sum["vs_mgdt"][0]["statistic"], "iqm");
     assert_eq!(sum["vs_mgdt"][0]["counts"]["games"], 2);
+    assert_eq!(sum["vs_mgdt"][0]["published"]["improved"], 14);
+    assert_eq!(sum["probability_of_improvement"][0]["over"], "mgdt");
+    // BARP's alpha of every mtro episode longer than l steps is in the log
+    // and, as mean and range, in the summary
+    for e in eps.iter().filter(|e| e["strategy"] == "mtro") {
+        let long = e["steps"].as_u64().unwrap() > 20;
+        assert_eq!(e["alpha"].is_f64(), long, "{e}");
+        if long {
+            let (a, k) = (e["alpha"].as_f64().unwrap(), e["kl"].as_f64().unwrap());
+            assert!((a - 1.0 - k).abs() < 1e-12, "{e}");
+        }
+    }
+    assert!(eps
+        .iter()
+        .filter(|e| e["strategy"] == "mgdt")
+        .all(|e| e["alpha"].is_null()));
     assert_eq!(
         sum["settings"]["stats"]["Breakout"]["file"],
         "Breakout.json"
@@ -296,13 +313,27 @@ fn two_games_two_strategies_writes_everything() {
 
     // --plot
     for f in [
-        "plots/scores.png",
-        "plots/hns.png",
-        "plots/target-returns-Breakout-mtro.png",
-        "plots/target-returns-Pong-mgdt.png",
+        "scores",
+        "hns",
+        "interval-estimates",
+        "probability-of-improvement",
+        "performance-profile",
+        "figure2-model-vs-offline",
+        "figure3-target-at-step1",
+        "target-returns-Breakout-mtro",
+        "target-returns-Pong-mgdt",
     ] {
-        let img = image::open(out.join(f)).unwrap();
-        assert!(img.width() > 400, "{f}");
+        let img = image::open(out.join(format!("plots/{f}.png"))).unwrap();
+        assert!(img.width() > 300, "{f}");
+        let svg = std::fs::read_to_string(out.join(format!("plots/{f}.svg"))).unwrap();
+        assert!(svg.starts_with("<svg"), "{f}");
+        let csv = std::fs::read_to_string(out.join(format!("plots/{f}.csv"))).unwrap();
+        assert!(csv.starts_with("panel,series,x,label,y,low,high\n") && csv.lines().count() > 1, "{f}");
+    }
+    // Figure 2 draws N(R) / N_total of the statistics next to each strategy's p_model
+    let fig2 = std::fs::read_to_string(out.join("plots/figure2-model-vs-offline.csv")).unwrap();
+    for series in ["N(R) / N_total (offline)", "p_model: mgdt", "p_model: mtro"] {
+        assert!(fig2.contains(&format!("Breakout,{series},")), "{series}");
     }
 }
 

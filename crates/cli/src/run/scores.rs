@@ -239,7 +239,7 @@ impl Metric {
     /// assert_eq!(Metric::Iqm.of(&t), 3.5); // middle 4 of 8: 2, 3, 4, 5
     /// assert_eq!(Metric::Mean.of(&t), 3.5);
     /// assert_eq!(Metric::Median.of(&t), 3.5); // of the game means 1.5 and 5.5
-    /// assert_eq!(Metric::OptimalityGap.of(&t), 1.0 - 6.0 / 8.0);
+    /// assert_eq!(Metric::OptimalityGap.of(&t), 1.0 - 7.0 / 8.0); // min(x, 1): 0 and seven 1s
     /// ```
     pub fn of(self, tasks: &[&[f64]]) -> f64 {
         if tasks.is_empty() {

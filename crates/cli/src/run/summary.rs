@@ -627,7 +627,8 @@ fn est3(e: &Estimate) -> String {
 }
 
 /// Marks the best cells of a row in bold; `values[i]` is cell `i`'s value
-/// (`None`: no cell), ties all marked, nothing marked with fewer than two.
+/// (`None`: no cell), ties all marked, nothing marked with fewer than two
+/// values or all equal.
 fn mark_best(cells: &[String], values: &[Option<f64>], higher_is_better: bool) -> Vec<String> {
     let finite: Vec<f64> = values
         .iter()
@@ -640,11 +641,13 @@ fn mark_best(cells: &[String], values: &[Option<f64>], higher_is_better: bool) -
     } else {
         finite.iter().copied().fold(f64::INFINITY, f64::min)
     };
+    // nothing to rank with fewer than two values or all of them equal
+    let spread = finite.len() >= 2 && finite.iter().any(|v| *v != best);
     cells
         .iter()
         .zip(values)
         .map(|(c, v)| match v {
-            Some(v) if finite.len() >= 2 && *v == best => format!("**{c}**"),
+            Some(v) if spread && *v == best => format!("**{c}**"),
             _ => c.clone(),
         })
         .collect()
@@ -759,7 +762,7 @@ impl Summary {
             &format!("{bold} std: population (ddof 0)."),
             |r| {
                 Some((
-                    format!("{} ± {:.2}", num(r.scores.mean), r.scores.std),
+                    format!("{} ± {}", num(r.scores.mean), num(r.scores.std)),
                     r.scores.mean,
                 ))
             },

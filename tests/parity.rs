@@ -1,7 +1,9 @@
 //! Parity of the Rust engine with the independent NumPy reference
 //! (`tools/reference/mgdt_ref.py`): the committed fixtures hold a tiny model
 //! converted by `tools/convert_checkpoint.py` and the reference's logits for
-//! a batch of windows (see `tests/fixtures/*/README.md` for the cases).
+//! a batch of windows (see `tests/fixtures/*/README.md` for the cases):
+//! `tiny` (the released layout, small), `tiny-alt` (other shapes) and
+//! `tiny-noreward` (a model without a reward head).
 //!
 //! Tolerance: max abs difference <= 1e-4 on every logit (the spec's bound
 //! for f32 against the reference; the reference computes in f64).
@@ -95,15 +97,21 @@ fn check_full_forward_on(name: &str, backend: MatmulBackend) {
     let case = load(name, backend);
     assert!(case.batch > 1);
     let out = case.model.forward(&case.inputs()).unwrap();
-    let reward = out
-        .reward_logits
-        .as_ref()
-        .expect("fixture models predict rewards");
-    for (head, got) in [
+    let predict_reward = case.model.config().predict_reward;
+    assert_eq!(out.reward_logits.is_some(), predict_reward, "{name}");
+    assert_eq!(
+        case.expected.contains_key("reward_logits"),
+        predict_reward,
+        "{name}"
+    );
+    let mut heads = vec![
         ("return_logits", &out.return_logits),
         ("action_logits", &out.action_logits),
-        ("reward_logits", reward),
-    ] {
+    ];
+    if let Some(reward) = out.reward_logits.as_ref() {
+        heads.push(("reward_logits", reward));
+    }
+    for (head, got) in heads {
         let want = &case.expected[head];
         assert_eq!(got.dims(), want.shape.as_slice(), "{name}: {head} shape");
         let err = max_abs_diff(&flat(got), &want.f32());
@@ -124,6 +132,13 @@ fn full_forward_matches_reference_other_shapes() {
     // d_model 96, 3 layers, 3 heads of 32, 12x12 patches, window 3, 60 returns
     // from -10, all return tokens kept: nothing may be tied to the released sizes.
     check_full_forward("tiny-alt");
+}
+
+#[test]
+fn full_forward_matches_reference_without_reward_head() {
+    // predict_reward false: no reward embedding, no reward head, 38 tokens
+    // per timestep (the head slots and the position table shift with it).
+    check_full_forward("tiny-noreward");
 }
 
 /// The two passes of an agent step read the same numbers as the reference's
@@ -166,6 +181,11 @@ fn policy_passes_match_reference_tiny() {
 #[test]
 fn policy_passes_match_reference_other_shapes() {
     check_policy_passes("tiny-alt");
+}
+
+#[test]
+fn policy_passes_match_reference_without_reward_head() {
+    check_policy_passes("tiny-noreward");
 }
 
 /// The fused pass (this step's pass 2 + the next step's pass 1) gives the
@@ -214,6 +234,11 @@ fn fused_pass_matches_reference_tiny() {
 #[test]
 fn fused_pass_matches_reference_other_shapes() {
     check_fused_pass("tiny-alt");
+}
+
+#[test]
+fn fused_pass_matches_reference_without_reward_head() {
+    check_fused_pass("tiny-noreward");
 }
 
 /// A first pass over other windows than the second pass's is a clear error on

@@ -3,7 +3,8 @@
 
 Usage:
     python3 tools/convert_checkpoint.py INPUT.pkl OUTPUT.safetensors
-        [--key-size 64] [--return-min -20] [--no-single-return-token]
+        [--return-min -20] [--no-single-return-token]
+        [--key-size K --override-head-rule]
 
 The official ``checkpoint_38274228.pkl`` is a pickle of ``(params, state)``:
 ``params[module][name]`` arrays, ``state`` empty. The pickle is read with an
@@ -12,6 +13,19 @@ inferred from the array shapes, every parameter is checked against it, and the
 arrays are written unchanged (float32, same shapes, no transposes) under the
 names ``"<module>/<param>"`` with the configuration in the file's metadata
 (keys ``mgdt.*``, all string values), which is what the Rust loader reads.
+
+Heads: the shapes give only ``num_heads * key_size``. The public model always
+builds ``d_model / 64`` heads of key size 64, so that is what the converter
+writes; a checkpoint that cannot be split that way is refused unless the
+caller names the key size and overrides the rule (``--key-size K
+--override-head-rule``). The metadata records the head count and key size
+(``mgdt.num_heads``, ``mgdt.key_size``) and whether they follow the rule
+(``mgdt.head_rule``: ``reference`` or ``override``); the loader checks them.
+
+Reward head: a model trained without ``predict_reward`` has neither the
+reward embedding (``embed_2``) nor the reward head (``rew_linear``); both or
+neither must be present. Such a file records ``mgdt.num_rewards`` as 4 (the
+public model's reward classes), a value no tensor uses.
 
 User errors (missing file, not a pickle, forbidden global, wrong structure,
 missing / unknown / misshaped parameters) print one message and exit with
@@ -44,6 +58,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent / "reference"))
 from mgdt_ref import (  # noqa: E402  (the path above makes the reference importable)
     EMBED,
+    HEAD_KEY_SIZE,
     ROOT,
     SEQUENCE,
     MgdtConfig,
@@ -53,6 +68,9 @@ from mgdt_ref import (  # noqa: E402  (the path above makes the reference import
 #: Version of the safetensors layout written here (metadata ``mgdt.format_version``).
 FORMAT_VERSION = "1"
 EXIT_USER_ERROR = 2
+#: Reward classes recorded for a model without a reward head (the public model's
+#: ATARI_NUM_REWARDS; no tensor of such a model uses it).
+NO_REWARD_HEAD_NUM_REWARDS = 4
 
 
 class ConversionError(Exception):
@@ -256,23 +274,41 @@ def _require(params: Mapping[str, Mapping[str, np.ndarray]], module: str, name: 
 
 def infer_config(
     params: Mapping[str, Mapping[str, np.ndarray]],
-    key_size: int = 64,
+    key_size: Optional[int] = None,
     return_min: int = -20,
     single_return_token: bool = True,
     image_height: int = 84,
     image_width: int = 84,
+    override_head_rule: bool = False,
 ) -> MgdtConfig:
     """The model configuration implied by the parameter shapes.
 
-    The number of heads is not visible in the shapes: it is
-    ``heads * key_size / key_size`` for the given ``key_size``.
+    The number of heads is not visible in the shapes (only
+    ``num_heads * key_size`` is). Without ``override_head_rule`` it follows
+    the public model's rule, ``d_model / 64`` heads of key size 64, and a
+    checkpoint that does not fit it is refused; ``key_size`` may then only be
+    64. With ``override_head_rule`` the heads are ``query width / key_size``
+    for the given ``key_size``.
     """
     rows, d_model = _require(params, ROOT, "positional_embeddings", 2)
     _, _, num_patches, d_img = _require(params, ROOT, "image_pos_enc", 4)
     kh, kw, channels, d_conv = _require(params, f"{EMBED}/image_emb", "w", 4)
     (num_returns, _) = _require(params, f"{EMBED}/embed", "embeddings", 2)
     (num_actions, _) = _require(params, f"{EMBED}/embed_1", "embeddings", 2)
-    (num_rewards, _) = _require(params, f"{EMBED}/embed_2", "embeddings", 2)
+    predict_reward = f"{ROOT}/rew_linear" in params
+    has_reward_embedding = f"{EMBED}/embed_2" in params
+    if predict_reward != has_reward_embedding:
+        found, lacking = (
+            (f"{ROOT}/rew_linear", f"{EMBED}/embed_2") if predict_reward else (f"{EMBED}/embed_2", f"{ROOT}/rew_linear")
+        )
+        raise ConversionError(
+            f"the checkpoint has '{found}' but no '{lacking}': a model with predict_reward has both the reward "
+            "embedding (embed_2) and the reward head (rew_linear), one without it has neither"
+        )
+    if predict_reward:
+        (num_rewards, _) = _require(params, f"{EMBED}/embed_2", "embeddings", 2)
+    else:
+        num_rewards = NO_REWARD_HEAD_NUM_REWARDS
     if kh != kw:
         raise ConversionError(
             f"parameter '{EMBED}/image_emb/w' has a non-square {kh}x{kw} kernel; expected square patches"
@@ -292,7 +328,6 @@ def infer_config(
         raise ConversionError(
             f"parameter '{EMBED}/embed_2/embeddings' has {num_rewards} reward classes, expected at least 4"
         )
-    predict_reward = f"{ROOT}/rew_linear" in params
     tokens_per_step = num_patches + (3 if predict_reward else 2)
     if rows % tokens_per_step != 0:
         raise ConversionError(
@@ -309,11 +344,28 @@ def infer_config(
     num_layers = max(layer_ids) + 1  # gaps surface as missing parameters below
 
     (_, qkv_width) = _require(params, f"{SEQUENCE}/h0_attn/query", "w", 2)
-    if key_size < 1 or qkv_width % key_size != 0:
-        raise ConversionError(
-            f"parameter '{SEQUENCE}/h0_attn/query/w' has {qkv_width} output columns, not a multiple of "
-            f"--key-size {key_size}"
-        )
+    if override_head_rule:
+        if key_size is None:
+            raise ConversionError("--override-head-rule needs --key-size: the heads cannot be read from the shapes")
+        if key_size < 1 or qkv_width % key_size != 0:
+            raise ConversionError(
+                f"parameter '{SEQUENCE}/h0_attn/query/w' has {qkv_width} output columns, not a multiple of "
+                f"--key-size {key_size}"
+            )
+    else:
+        if key_size is not None and key_size != HEAD_KEY_SIZE:
+            raise ConversionError(
+                f"--key-size {key_size} departs from the public model's rule (d_model / {HEAD_KEY_SIZE} heads "
+                f"of key size {HEAD_KEY_SIZE}), and a wrong key size passes every shape check while splitting "
+                "the heads differently; add --override-head-rule if this model really was built with it"
+            )
+        if d_model % HEAD_KEY_SIZE != 0 or qkv_width != d_model:
+            raise ConversionError(
+                f"the public model builds d_model / {HEAD_KEY_SIZE} heads of key size {HEAD_KEY_SIZE}, but this "
+                f"checkpoint has d_model {d_model} and '{SEQUENCE}/h0_attn/query/w' has {qkv_width} output "
+                f"columns; if it was built with other heads, pass --key-size K --override-head-rule"
+            )
+        key_size = HEAD_KEY_SIZE
     try:
         return MgdtConfig(
             d_model=d_model,
@@ -385,6 +437,7 @@ def metadata(config: MgdtConfig, source_name: str, source_sha256: str) -> Dict[s
         "mgdt.num_layers": str(config.num_layers),
         "mgdt.num_heads": str(config.num_heads),
         "mgdt.key_size": str(config.key_size),
+        "mgdt.head_rule": "reference" if config.follows_head_rule else "override",
         "mgdt.patch_size": str(config.patch_size),
         "mgdt.image_height": str(config.image_height),
         "mgdt.image_width": str(config.image_width),
@@ -410,15 +463,22 @@ def _current_umask() -> int:
 def convert(
     input_path: Path,
     output_path: Path,
-    key_size: int = 64,
+    key_size: Optional[int] = None,
     return_min: int = -20,
     single_return_token: bool = True,
+    override_head_rule: bool = False,
 ) -> Tuple[MgdtConfig, int, int]:
     """Convert one checkpoint; returns ``(config, parameter count, tensor count)``."""
     from safetensors.numpy import save_file
 
     params, raw = load_checkpoint(input_path)
-    config = infer_config(params, key_size=key_size, return_min=return_min, single_return_token=single_return_token)
+    config = infer_config(
+        params,
+        key_size=key_size,
+        return_min=return_min,
+        single_return_token=single_return_token,
+        override_head_rule=override_head_rule,
+    )
     validate(params, config)
     tensors = {
         f"{module}/{name}": np.ascontiguousarray(arr)
@@ -452,8 +512,14 @@ def main(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("input", type=Path, help="checkpoint pickle, e.g. weights/checkpoint_38274228.pkl")
     parser.add_argument("output", type=Path, help="output .safetensors file")
     parser.add_argument(
-        "--key-size", type=int, default=64,
-        help="attention key size; num_heads = query width / key size (default 64, as released)",
+        "--key-size", type=int, default=None,
+        help="attention key size, only with --override-head-rule (otherwise 64: d_model / 64 heads, "
+        "the public model's rule)",
+    )
+    parser.add_argument(
+        "--override-head-rule", action="store_true",
+        help="the model was built with heads other than d_model / 64 of key size 64: num_heads = "
+        "query width / --key-size (recorded as mgdt.head_rule = override)",
     )
     parser.add_argument("--return-min", type=int, default=-20, help="lowest return of the table (default -20)")
     parser.add_argument(
@@ -461,11 +527,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         help="the model attends to the return token of every timestep (released model: only the first)",
     )
     args = parser.parse_args(argv)
-    if args.key_size < 1:
+    if args.key_size is not None and args.key_size < 1:
         parser.error(f"--key-size must be a positive integer, found {args.key_size}")
     try:
         config, n_params, n_tensors = convert(
-            args.input, args.output, args.key_size, args.return_min, args.single_return_token
+            args.input, args.output, args.key_size, args.return_min, args.single_return_token,
+            args.override_head_rule,
         )
     except ConversionError as exc:
         print(f"convert_checkpoint: error: {exc}", file=sys.stderr)

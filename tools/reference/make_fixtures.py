@@ -5,7 +5,9 @@ Usage: python3 tools/reference/make_fixtures.py [--out-dir tests/fixtures]
 
 For each fixture model (``tiny``: the released layout at a small size;
 ``tiny-alt``: a differently shaped model so nothing can be tied to the released
-sizes) it writes, deterministically (fixed seeds):
+sizes; ``tiny-noreward``: a model trained without ``predict_reward``, so no
+reward embedding, reward head or reward token) it writes, deterministically
+(fixed seeds):
 
 - ``checkpoint.pkl``: a random model pickled like the official checkpoint,
   ``(params, {})`` with nested dicts of float32 NumPy arrays;
@@ -78,11 +80,27 @@ FIXTURES = (
         ),
         param_seed=20240602,
         case_seed=8,
-        converter_flags=("--key-size", "32", "--return-min", "-10", "--no-single-return-token"),
+        converter_flags=(
+            "--key-size", "32", "--override-head-rule", "--return-min", "-10", "--no-single-return-token",
+        ),
         summary=(
             "a differently shaped model: d_model 96, 3 layers, 3 heads of 32, patch 12 (7x7 = 49 "
             "patches), window 3, 18 actions, 4 rewards, 60 returns from -10, "
             "single_return_token FALSE (every return token is attended), predict_reward true"
+        ),
+    ),
+    Fixture(
+        name="tiny-noreward",
+        config=MgdtConfig(d_model=64, num_layers=2, num_heads=1, key_size=64, patch_size=14, window=4,
+                          predict_reward=False),
+        param_seed=20240603,
+        case_seed=9,
+        converter_flags=(),
+        summary=(
+            "a model without a reward head: d_model 64, 2 layers, 1 head of 64, patch 14 (36 patches), "
+            "window 4, 18 actions, 120 returns from -20, single_return_token true, predict_reward FALSE "
+            "(no reward embedding embed_2, no reward head rew_linear, 38 tokens per timestep: rewards "
+            "are inputs that no logit depends on)"
         ),
     ),
 )
@@ -265,8 +283,9 @@ def readme(fixture: Fixture, cases: List[Case], inputs: Dict[str, np.ndarray]) -
         + (" " + " ".join(fixture.converter_flags) if fixture.converter_flags else "") + "`.",
         "- `cases.safetensors`: inputs `observations` u8 [B,T,84,84,1], `returns` i32 [B,T], "
         "`actions` i32 [B,T], `rewards` f32 [B,T], and the reference's expected `return_logits` "
-        f"f32 [B,T,{cfg.num_returns}], `action_logits` f32 [B,T,{cfg.num_actions}], `reward_logits` "
-        f"f32 [B,T,{cfg.num_rewards}], computed in float64 by `tools/reference/mgdt_ref.py` then cast. "
+        f"f32 [B,T,{cfg.num_returns}], `action_logits` f32 [B,T,{cfg.num_actions}]"
+        + (f", `reward_logits` f32 [B,T,{cfg.num_rewards}]" if cfg.predict_reward else " (no reward head)")
+        + ", computed in float64 by `tools/reference/mgdt_ref.py` then cast. "
         f"B = {len(cases)}, T = {cfg.window}. Compare f32 engines with max abs difference <= 1e-4.",
         "- `policy.safetensors`: the reference's sampling distributions (float64) for float32 logit rows: "
         f"`action_logits` [{len(cases) + 5}, {cfg.num_actions}] (each case row's last-timestep action logits, "
@@ -321,7 +340,8 @@ def make_fixture(fixture: Fixture, out_root: Path) -> None:
     tensors = dict(inputs)
     tensors["return_logits"] = ret.astype(np.float32)
     tensors["action_logits"] = act.astype(np.float32)
-    tensors["reward_logits"] = rew.astype(np.float32)
+    if rew is not None:
+        tensors["reward_logits"] = rew.astype(np.float32)
     meta = {
         "fixture": fixture.name,
         "model": fixture.summary,
@@ -345,7 +365,7 @@ def main() -> int:
     """Regenerate every fixture."""
     parser = argparse.ArgumentParser(description="Regenerate the MGDT fixtures deterministically.")
     parser.add_argument("--out-dir", type=Path, default=REPO / "tests" / "fixtures",
-                        help="folder that receives tiny/ and tiny-alt/ (default tests/fixtures)")
+                        help="folder that receives one subfolder per fixture (default tests/fixtures)")
     args = parser.parse_args()
     for fixture in FIXTURES:
         make_fixture(fixture, args.out_dir)

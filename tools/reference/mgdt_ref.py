@@ -21,6 +21,8 @@ cannot be inspected.
 
 The released model has ``predict_reward = True`` and
 ``single_return_token = True``; both switches are supported for other models.
+A model without ``predict_reward`` has neither the reward embedding
+(``embed_2``) nor the reward head (``rew_linear``), as in the public model.
 """
 
 from __future__ import annotations
@@ -42,6 +44,9 @@ EMBED = "decision_transformer/~_embed_inputs"
 LAYER_NORM_EPS = 1e-5
 #: Value written into masked attention logits (a finite number, not -inf).
 MASKED_LOGIT = -1e30
+#: Key size of every attention head in the public model, which builds
+#: ``d_model // HEAD_KEY_SIZE`` heads (and requires d_model to be a multiple of it).
+HEAD_KEY_SIZE = 64
 #: Reward classes produced from a raw reward's sign (class 2, "episode end",
 #: only exists in training data).
 REWARD_CLASS_POSITIVE = 1
@@ -93,6 +98,11 @@ class MgdtConfig:
         if self.num_rewards < 4:
             # The sign encoding produces class 3 for negative rewards.
             raise ValueError(f"MgdtConfig.num_rewards must be at least 4, found {self.num_rewards}")
+
+    @property
+    def follows_head_rule(self) -> bool:
+        """Whether the heads are the public model's: ``d_model / 64`` heads of key size 64."""
+        return self.key_size == HEAD_KEY_SIZE and self.num_heads * HEAD_KEY_SIZE == self.d_model
 
     @property
     def patches_per_column(self) -> int:
@@ -157,7 +167,12 @@ def param_shapes(config: MgdtConfig) -> Dict[str, Dict[str, Tuple[int, ...]]]:
         f"{EMBED}/image_emb": {"w": (p, p, config.image_channels, d), "b": (d,)},
         f"{SEQUENCE}/ln_f": {"scale": (d,), "offset": (d,)},
     }
-    if config.predict_reward:
+    if not config.predict_reward:
+        # The reward embedding and the reward head exist together or not at all
+        # (the public model builds both only under its predict_reward switch).
+        # Deleted rather than added late: init_params draws in this dict's order.
+        del shapes[f"{EMBED}/embed_2"]
+    else:
         shapes[f"{ROOT}/rew_linear"] = {"w": (d, config.num_rewards), "b": (config.num_rewards,)}
     for layer in range(config.num_layers):
         h = f"{SEQUENCE}/h{layer}"

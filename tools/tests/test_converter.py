@@ -51,14 +51,14 @@ def tiny_params():
 EXPECTED_META = {
     "tiny": {
         "mgdt.format_version": "1", "mgdt.d_model": "128", "mgdt.num_layers": "2", "mgdt.num_heads": "2",
-        "mgdt.key_size": "64", "mgdt.patch_size": "14", "mgdt.image_height": "84", "mgdt.image_width": "84",
+        "mgdt.key_size": "64", "mgdt.head_rule": "reference", "mgdt.patch_size": "14", "mgdt.image_height": "84", "mgdt.image_width": "84",
         "mgdt.image_channels": "1", "mgdt.window": "4", "mgdt.num_actions": "18", "mgdt.num_rewards": "4",
         "mgdt.num_returns": "120", "mgdt.return_min": "-20", "mgdt.single_return_token": "true",
         "mgdt.predict_reward": "true", "mgdt.source": "checkpoint.pkl",
     },
     "tiny-alt": {
         "mgdt.format_version": "1", "mgdt.d_model": "96", "mgdt.num_layers": "3", "mgdt.num_heads": "3",
-        "mgdt.key_size": "32", "mgdt.patch_size": "12", "mgdt.image_height": "84", "mgdt.image_width": "84",
+        "mgdt.key_size": "32", "mgdt.head_rule": "override", "mgdt.patch_size": "12", "mgdt.image_height": "84", "mgdt.image_width": "84",
         "mgdt.image_channels": "1", "mgdt.window": "3", "mgdt.num_actions": "18", "mgdt.num_rewards": "4",
         "mgdt.num_returns": "60", "mgdt.return_min": "-10", "mgdt.single_return_token": "false",
         "mgdt.predict_reward": "true", "mgdt.source": "checkpoint.pkl",
@@ -66,7 +66,11 @@ EXPECTED_META = {
 }
 
 
-@pytest.mark.parametrize("name", ["tiny", "tiny-alt"])
+EXPECTED_META["tiny-noreward"] = dict(
+    EXPECTED_META["tiny"], **{"mgdt.d_model": "64", "mgdt.num_heads": "1", "mgdt.predict_reward": "false"})
+
+
+@pytest.mark.parametrize("name", ["tiny", "tiny-alt", "tiny-noreward"])
 def test_round_trip_of_the_committed_checkpoint(name, tmp_path):
     fx = fixture_by_name(name)
     pkl = FIXTURES / name / "checkpoint.pkl"
@@ -132,28 +136,67 @@ def test_released_layout_gives_the_released_config():
     assert meta["mgdt.num_layers"] == "10" and meta["mgdt.num_returns"] == "120"
 
 
-def test_key_size_flag_sets_the_heads(tiny_params, tmp_path):
-    _, params = tiny_params
+def test_heads_follow_the_reference_rule_unless_overridden(tiny_params, tmp_path):
+    _, params = tiny_params  # d_model 128: the rule gives 2 heads of 64
     pkl = write_pickle(tmp_path / "ck.pkl", (params, {}))
     out = tmp_path / "m.safetensors"
-    assert run_converter(pkl, out, "--key-size", "32").returncode == 0
+    for flags in ((), ("--key-size", "64")):
+        assert run_converter(pkl, out, *flags).returncode == 0
+        with safe_open(str(out), "np") as f:
+            meta = f.metadata()
+        assert (meta["mgdt.num_heads"], meta["mgdt.key_size"], meta["mgdt.head_rule"]) == ("2", "64", "reference")
+    # A key size that divides d_model passes every shape check: refused without the override.
+    out.unlink()
+    assert_user_error(run_converter(pkl, out, "--key-size", "32"), "--key-size 32 departs from",
+                      "d_model / 64 heads", "--override-head-rule")
+    assert not out.exists()
+    assert run_converter(pkl, out, "--key-size", "32", "--override-head-rule").returncode == 0
     with safe_open(str(out), "np") as f:
-        assert f.metadata()["mgdt.num_heads"] == "4" and f.metadata()["mgdt.key_size"] == "32"
-    assert_user_error(run_converter(pkl, out, "--key-size", "48"), "not a multiple of --key-size 48")
+        meta = f.metadata()
+    assert (meta["mgdt.num_heads"], meta["mgdt.key_size"], meta["mgdt.head_rule"]) == ("4", "32", "override")
+    # The override with the rule's own numbers is recorded as following the rule.
+    assert run_converter(pkl, out, "--key-size", "64", "--override-head-rule").returncode == 0
+    with safe_open(str(out), "np") as f:
+        assert f.metadata()["mgdt.head_rule"] == "reference"
+    assert_user_error(run_converter(pkl, out, "--key-size", "48", "--override-head-rule"),
+                      "not a multiple of --key-size 48")
+    assert_user_error(run_converter(pkl, out, "--override-head-rule"), "--override-head-rule needs --key-size")
+
+
+def test_a_model_the_rule_cannot_split_needs_the_override(tmp_path):
+    # d_model 96 is no multiple of 64 (tiny-alt: 3 heads of 32).
+    fx = fixture_by_name("tiny-alt")
+    pkl = FIXTURES / "tiny-alt" / "checkpoint.pkl"
+    out = tmp_path / "m.safetensors"
+    assert_user_error(run_converter(pkl, out, "--return-min", "-10", "--no-single-return-token"),
+                      "d_model 96", "96 output columns", "--key-size K --override-head-rule")
+    assert run_converter(pkl, out, *fx.converter_flags).returncode == 0
 
 
 def test_model_without_reward_prediction(tmp_path):
     cfg = mgdt_ref.MgdtConfig(d_model=32, num_layers=1, num_heads=2, key_size=16, window=2, predict_reward=False)
     params = mgdt_ref.init_params(cfg, seed=3)
+    # As the public model: no reward head and no reward embedding without predict_reward.
     assert "decision_transformer/rew_linear" not in params
+    assert "decision_transformer/~_embed_inputs/embed_2" not in params
     pkl = write_pickle(tmp_path / "ck.pkl", (params, {}))
     out = tmp_path / "m.safetensors"
-    done = run_converter(pkl, out, "--key-size", "16")
+    done = run_converter(pkl, out, "--key-size", "16", "--override-head-rule")
     assert done.returncode == 0, done.stderr
+    assert "embed_2" not in " ".join(load_file(str(out)))
     with safe_open(str(out), "np") as f:
         meta = f.metadata()
     assert meta["mgdt.predict_reward"] == "false" and meta["mgdt.window"] == "2"
-    assert meta["mgdt.num_heads"] == "2" and meta["mgdt.d_model"] == "32"
+    assert meta["mgdt.num_heads"] == "2" and meta["mgdt.d_model"] == "32" and meta["mgdt.num_rewards"] == "4"
+
+
+@pytest.mark.parametrize("drop", ["decision_transformer/rew_linear", "decision_transformer/~_embed_inputs/embed_2"])
+def test_reward_head_and_reward_embedding_come_together(tiny_params, tmp_path, drop):
+    _, params = tiny_params
+    partial = {m: dict(v) for m, v in params.items() if m != drop}
+    pkl = write_pickle(tmp_path / "ck.pkl", (partial, {}))
+    other = ({"decision_transformer/rew_linear", "decision_transformer/~_embed_inputs/embed_2"} - {drop}).pop()
+    assert_user_error(run_converter(pkl, tmp_path / "m.safetensors"), f"has '{other}' but no '{drop}'")
 
 
 def test_ordered_dicts_and_pickle_protocol_5(tiny_params, tmp_path):

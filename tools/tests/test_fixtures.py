@@ -21,6 +21,15 @@ import mgdt_ref
 NAMES = [f.name for f in make_fixtures.FIXTURES]
 INPUTS = ("observations", "returns", "actions", "rewards")
 OUTPUTS = ("return_logits", "action_logits", "reward_logits")
+
+
+def outputs(cfg):
+    """The logits a fixture holds: no reward logits without a reward head."""
+    return OUTPUTS if cfg.predict_reward else OUTPUTS[:2]
+
+
+def fixture_config(name):
+    return next(f for f in make_fixtures.FIXTURES if f.name == name).config
 # Expected logits are float64 results cast to float32; a different BLAS summation
 # order (another CPU) may move a value by ~1e-15 and, rarely, flip its last f32 bit.
 LOGIT_TOL = 1e-6
@@ -70,10 +79,10 @@ def test_regenerating_reproduces_the_committed_files(name, regenerated):
     assert meta_new == meta_old
     # cases.safetensors: identical inputs, expected logits within LOGIT_TOL.
     c_new, c_old = load_file(str(new / "cases.safetensors")), load_file(str(old / "cases.safetensors"))
-    assert set(c_new) == set(c_old) == set(INPUTS + OUTPUTS)
+    assert set(c_new) == set(c_old) == set(INPUTS + outputs(fixture_config(name)))
     for key in INPUTS:
         assert c_new[key].dtype == c_old[key].dtype and c_new[key].tobytes() == c_old[key].tobytes(), key
-    for key in OUTPUTS:
+    for key in outputs(fixture_config(name)):
         assert c_new[key].dtype == np.float32 and c_new[key].shape == c_old[key].shape
         assert np.abs(c_new[key] - c_old[key]).max() <= LOGIT_TOL, key
     # policy.safetensors: identical logit rows, probabilities within LOGIT_TOL.
@@ -95,7 +104,11 @@ def test_committed_cases_cover_what_they_claim(name):
     assert c["observations"].shape == (b, t, 84, 84, 1) and c["observations"].dtype == np.uint8
     assert c["returns"].dtype == np.int32 and c["actions"].dtype == np.int32 and c["rewards"].dtype == np.float32
     assert c["return_logits"].shape == (b, t, cfg.num_returns)
-    assert c["action_logits"].shape == (b, t, 18) and c["reward_logits"].shape == (b, t, 4)
+    assert c["action_logits"].shape == (b, t, 18)
+    if cfg.predict_reward:
+        assert c["reward_logits"].shape == (b, t, 4)
+    else:
+        assert "reward_logits" not in c
     assert set(c["actions"].ravel().tolist()) == set(range(18))
     r0 = c["returns"][:, 0].tolist()
     lo, hi = cfg.return_min, cfg.return_max
@@ -112,10 +125,10 @@ def test_committed_cases_cover_what_they_claim(name):
     # Rows that differ only by a return that clamps to the same token give identical logits,
     # and inputs that differ elsewhere do not.
     for a, z in ((2, 3), (2, 4), (5, 6)):
-        for key in OUTPUTS:
+        for key in outputs(cfg):
             np.testing.assert_array_equal(c[key][a], c[key][z])
     assert np.abs(c["action_logits"][0] - c["action_logits"][1]).max() > 1e-3
-    for key in OUTPUTS:
+    for key in outputs(cfg):
         flat = c[key].reshape(b, -1)
         distinct = {flat[i].tobytes() for i in range(b)}
         assert len(distinct) == b - 3, key
@@ -131,8 +144,11 @@ def test_committed_cases_are_the_reference_outputs_of_the_committed_model(name):
     for key, arr in tensors.items():
         module, pname = key.rsplit("/", 1)
         params.setdefault(module, {})[pname] = arr
+    assert ("decision_transformer/~_embed_inputs/embed_2" in params) == fx.config.predict_reward
+    assert ("decision_transformer/rew_linear" in params) == fx.config.predict_reward
     got = mgdt_ref.forward(params, fx.config, *(c[k] for k in INPUTS))
-    for key, arr in zip(OUTPUTS, got):
+    assert (got[2] is None) == (not fx.config.predict_reward)
+    for key, arr in zip(outputs(fx.config), got):
         assert np.abs(arr - c[key]).max() <= LOGIT_TOL, key
 
 

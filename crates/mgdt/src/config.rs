@@ -5,6 +5,10 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 
+/// Key size of every attention head in the public model, which builds
+/// `d_model / 64` heads (see [`Config::follows_head_rule`]).
+pub const HEAD_KEY_SIZE: usize = 64;
+
 /// Hyper-parameters of one Multi-Game Decision Transformer.
 ///
 /// Nothing in the engine is tied to the released sizes: every shape is derived
@@ -92,6 +96,14 @@ impl Config {
         self.tokens_per_step() * self.window
     }
 
+    /// Whether the heads are the public model's: `d_model / 64` heads of key
+    /// size 64. The weights' shapes only show `num_heads * key_size`, so a
+    /// file with other heads must say so (metadata `mgdt.head_rule =
+    /// "override"`, see [`Config::from_metadata`]).
+    pub fn follows_head_rule(&self) -> bool {
+        self.key_size == HEAD_KEY_SIZE && self.num_heads * HEAD_KEY_SIZE == self.d_model
+    }
+
     /// Width of the concatenated heads (`num_heads * key_size`).
     pub fn attn_size(&self) -> usize {
         self.num_heads * self.key_size
@@ -177,6 +189,12 @@ impl Config {
 
     /// Reads the config from safetensors metadata (`mgdt.*` keys, as written by
     /// `tools/convert_checkpoint.py`). `path` only names the file in errors.
+    ///
+    /// Heads: `mgdt.head_rule` is `"reference"` (`d_model / 64` heads of key
+    /// size 64, checked) or `"override"` (the converter was told the key
+    /// size explicitly). Files written before the key existed are read as
+    /// `"reference"`: they load when their heads follow the rule and are
+    /// refused otherwise, because a wrong key size passes every shape check.
     pub fn from_metadata(meta: &HashMap<String, String>, path: &Path) -> Result<Self> {
         let get = |key: &str| -> Result<&String> {
             meta.get(&format!("mgdt.{key}"))
@@ -237,6 +255,37 @@ impl Config {
             predict_reward: flag("predict_reward")?,
         };
         config.validate()?;
+        let rule = meta.get("mgdt.head_rule").map(String::as_str);
+        let head_error = |problem: String| Error::Metadata {
+            path: path.to_path_buf(),
+            key: "mgdt.head_rule".into(),
+            problem,
+        };
+        match rule {
+            Some("override") => {}
+            Some("reference") | None if config.follows_head_rule() => {}
+            Some("reference") | None => {
+                return Err(head_error(format!(
+                    "{} (the heads must be d_model / {HEAD_KEY_SIZE} = {} of key size {HEAD_KEY_SIZE}), \
+                     but the file has {} heads of key size {}; if the model was built that way, \
+                     re-convert it with `--key-size {} --override-head-rule`",
+                    if rule.is_some() {
+                        "is \"reference\""
+                    } else {
+                        "is missing, which means \"reference\""
+                    },
+                    config.d_model as f64 / HEAD_KEY_SIZE as f64,
+                    config.num_heads,
+                    config.key_size,
+                    config.key_size
+                )))
+            }
+            Some(v) => {
+                return Err(head_error(format!(
+                    "should be \"reference\" or \"override\", found {v:?}"
+                )))
+            }
+        }
         Ok(config)
     }
 
@@ -251,6 +300,12 @@ impl Config {
         put("num_layers", self.num_layers.to_string());
         put("num_heads", self.num_heads.to_string());
         put("key_size", self.key_size.to_string());
+        let rule = if self.follows_head_rule() {
+            "reference"
+        } else {
+            "override"
+        };
+        put("head_rule", rule.into());
         put("patch_size", self.patch_size.to_string());
         put("image_height", self.image_height.to_string());
         put("image_width", self.image_width.to_string());
@@ -290,6 +345,41 @@ mod tests {
         assert_eq!(c.return_token(99), 119);
         assert_eq!(c.return_token(100), 119);
         assert_eq!(c.return_token(5000), 119);
+    }
+
+    #[test]
+    fn heads_follow_the_rule_unless_the_file_overrides_it() {
+        let path = Path::new("w.safetensors");
+        let c = Config::tiny();
+        assert!(c.follows_head_rule() && Config::released().follows_head_rule());
+        let mut m = c.to_metadata();
+        assert_eq!(m["mgdt.head_rule"], "reference");
+        // Files from before the key: the rule is checked.
+        m.remove("mgdt.head_rule");
+        assert_eq!(Config::from_metadata(&m, path).unwrap(), c);
+        // 4 heads of 32 instead of 2 of 64: the same shapes, other heads.
+        m.insert("mgdt.num_heads".into(), "4".into());
+        m.insert("mgdt.key_size".into(), "32".into());
+        let msg = Config::from_metadata(&m, path).unwrap_err().to_string();
+        assert!(
+            msg.contains("w.safetensors")
+                && msg.contains("mgdt.head_rule")
+                && msg.contains("is missing")
+                && msg.contains("4 heads of key size 32")
+                && msg.contains("--key-size 32 --override-head-rule"),
+            "{msg}"
+        );
+        m.insert("mgdt.head_rule".into(), "reference".into());
+        let msg = Config::from_metadata(&m, path).unwrap_err().to_string();
+        assert!(msg.contains("is \"reference\""), "{msg}");
+        m.insert("mgdt.head_rule".into(), "override".into());
+        let other = Config::from_metadata(&m, path).unwrap();
+        assert_eq!((other.num_heads, other.key_size), (4, 32));
+        assert!(!other.follows_head_rule());
+        assert_eq!(other.to_metadata()["mgdt.head_rule"], "override");
+        m.insert("mgdt.head_rule".into(), "maybe".into());
+        let msg = Config::from_metadata(&m, path).unwrap_err().to_string();
+        assert!(msg.contains("\"maybe\""), "{msg}");
     }
 
     #[test]

@@ -169,3 +169,55 @@ fn saved_random_weights_load_back_identically() {
         assert_eq!(a, b, "{name}");
     }
 }
+
+/// A model without a reward head, as the converter writes it: no reward
+/// embedding (`embed_2`) and no reward head (`rew_linear`), 38 tokens per
+/// timestep. One with the embedding but no head is another architecture.
+#[test]
+fn a_model_without_reward_head_loads_and_its_reward_embedding_would_be_unexpected() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/fixtures/tiny-noreward/model.safetensors");
+    let w = Weights::load(&path).unwrap();
+    let c = w.config();
+    assert!(!c.predict_reward);
+    assert_eq!((c.d_model, c.num_heads, c.tokens_per_step()), (64, 1, 38));
+    assert!(w
+        .get("decision_transformer/~_embed_inputs/embed_2/embeddings")
+        .is_err());
+    assert!(w.get("decision_transformer/rew_linear/w").is_err());
+    // The tiny fixture (with a reward head) relabelled as having none.
+    let (_d, path) = rewritten(|_, m| {
+        m.insert("mgdt.predict_reward".into(), "false".into());
+    });
+    let msg = Weights::load(&path).unwrap_err().to_string();
+    assert!(
+        msg.contains("unexpected tensor")
+            && (msg.contains("embed_2") || msg.contains("rew_linear")),
+        "{msg}"
+    );
+}
+
+/// The shapes only show `num_heads * key_size`: a file that claims 4 heads
+/// of 32 where the rule gives 2 of 64 loads only when it says it overrides
+/// the rule.
+#[test]
+fn other_heads_need_the_override_in_the_metadata() {
+    let (_d, path) = rewritten(|_, m| {
+        m.insert("mgdt.num_heads".into(), "4".into());
+        m.insert("mgdt.key_size".into(), "32".into());
+    });
+    let msg = Weights::load(&path).unwrap_err().to_string();
+    assert!(
+        msg.contains("edited.safetensors")
+            && msg.contains("mgdt.head_rule")
+            && msg.contains("--override-head-rule"),
+        "{msg}"
+    );
+    let (_d, path) = rewritten(|_, m| {
+        m.insert("mgdt.num_heads".into(), "4".into());
+        m.insert("mgdt.key_size".into(), "32".into());
+        m.insert("mgdt.head_rule".into(), "override".into());
+    });
+    let c = Weights::load(&path).unwrap().config().clone();
+    assert_eq!((c.num_heads, c.key_size), (4, 32));
+}

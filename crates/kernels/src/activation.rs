@@ -563,7 +563,8 @@ mod tests {
             }
             return;
         }
-        eprintln!("SKIPPED avx2 GELU: the CPU has no AVX2 + FMA");
+        let isa = crate::require_isa::Isa::Avx2;
+        crate::require_isa::skip_or_fail(isa, "avx2 GELU", "the CPU has no AVX2 + FMA");
     }
 
     #[test]

@@ -49,6 +49,7 @@ mod bf16;
 mod cpu;
 mod pool;
 mod portable;
+pub mod require_isa;
 mod scratch;
 #[cfg(target_arch = "x86_64")]
 pub mod simd;

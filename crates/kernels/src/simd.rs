@@ -48,7 +48,11 @@ mod tests {
     #[test]
     fn transpose16_transposes() {
         if !std::arch::is_x86_feature_detected!("avx512f") {
-            println!("transpose16_transposes: skipped, this CPU has no AVX-512F");
+            crate::require_isa::skip_or_fail(
+                crate::require_isa::Isa::Avx512,
+                "transpose16_transposes",
+                "this CPU has no AVX-512F",
+            );
             return;
         }
         let m: Vec<f32> = (0..256).map(|i| i as f32).collect();

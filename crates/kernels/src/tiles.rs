@@ -442,7 +442,8 @@ mod tests {
     #[test]
     fn products_match_f64_on_rounded_values() {
         if !available() {
-            eprintln!("skipping tiles test: {}", cpu_features());
+            let isa = crate::require_isa::Isa::Amx;
+            crate::require_isa::skip_or_fail(isa, "tiles test", cpu_features());
             return;
         }
         for &(m, k, n) in &[
@@ -511,7 +512,8 @@ mod tests {
     #[test]
     fn short_inputs_are_refused() {
         if !available() {
-            eprintln!("skipping tiles test: {}", cpu_features());
+            let isa = crate::require_isa::Isa::Amx;
+            crate::require_isa::skip_or_fail(isa, "tiles test", cpu_features());
             return;
         }
         let row = [1.0f32; 3];

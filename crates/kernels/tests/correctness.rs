@@ -8,10 +8,12 @@
 //!   <= 3e-2 * scale so a wrong rounding or layout still fails.
 //!
 //! The portable kernels always run; an x86 kernel the CPU lacks is skipped
-//! with a printed message.
+//! with a printed message, or fails where `MTRO_REQUIRE_ISA` requires its
+//! instruction set (`mgdt_kernels::require_isa`).
 
 use std::sync::OnceLock;
 
+use mgdt_kernels::require_isa::{skip_kernel_or_fail, skip_or_fail, Isa};
 use mgdt_kernels::{
     cpu_features, gelu_tanh, gelu_tanh_inplace, round_to_bf16, Epilogue, Kernel, KernelError,
     PackedLinear, Pool, Precision,
@@ -136,7 +138,7 @@ fn check_kernel(kernel: Kernel) -> bool {
         let l = match layer(case, kernel) {
             Ok(l) => l,
             Err(e) => {
-                eprintln!("SKIPPED {kernel}: {e}");
+                skip_kernel_or_fail(kernel, &kernel.to_string(), e);
                 return false;
             }
         };
@@ -209,30 +211,21 @@ fn bf16_avx512_matches_f64_reference_of_rounded_data() {
 #[test]
 fn f32_avx2_matches_f64_reference() {
     if !check_kernel(Kernel::F32Avx2) {
-        eprintln!(
-            "SKIPPED f32 AVX2 test: this CPU has no AVX2 + FMA ({})",
-            cpu_features()
-        );
+        skip_or_fail(Isa::Avx2, "f32 AVX2 test", cpu_features());
     }
 }
 
 #[test]
 fn bf16_avx2_matches_f64_reference_of_rounded_data() {
     if !check_kernel(Kernel::Bf16Avx2) {
-        eprintln!(
-            "SKIPPED bf16 AVX2 test: this CPU has no AVX2 + FMA ({})",
-            cpu_features()
-        );
+        skip_or_fail(Isa::Avx2, "bf16 AVX2 test", cpu_features());
     }
 }
 
 #[test]
 fn f32_amx_split_matches_f64_reference() {
     if !check_kernel(Kernel::F32AmxSplit) {
-        eprintln!(
-            "SKIPPED f32 AMX split test: this CPU/OS has no usable AMX ({})",
-            cpu_features()
-        );
+        skip_or_fail(Isa::Amx, "f32 AMX split test", cpu_features());
     }
 }
 
@@ -245,7 +238,7 @@ fn f32_amx_split_is_as_accurate_as_f32_fma() {
     let pool = pool(2);
     for case in cases() {
         let Ok(split) = layer(case, Kernel::F32AmxSplit) else {
-            eprintln!("SKIPPED f32 AMX split: not available here");
+            skip_or_fail(Isa::Amx, "f32 AMX split accuracy", cpu_features());
             return;
         };
         let fma = layer(case, Kernel::F32Portable).expect("portable runs everywhere");
@@ -273,10 +266,7 @@ fn f32_amx_split_is_as_accurate_as_f32_fma() {
 #[test]
 fn bf16_amx_matches_f64_reference_of_rounded_data() {
     if !check_kernel(Kernel::Bf16Amx) {
-        eprintln!(
-            "SKIPPED bf16 AMX test: this CPU/OS has no usable AMX ({})",
-            cpu_features()
-        );
+        skip_or_fail(Isa::Amx, "bf16 AMX test", cpu_features());
     }
 }
 
@@ -320,7 +310,7 @@ fn thread_count_does_not_change_results() {
     for kernel in Kernel::ALL {
         for case in cases().iter().filter(|c| c.m * c.k * c.n <= 60_000_000) {
             let Ok(l) = layer(case, kernel) else {
-                eprintln!("SKIPPED {kernel}: not available here");
+                skip_kernel_or_fail(kernel, &format!("{kernel} thread counts"), cpu_features());
                 break;
             };
             let outs: Vec<Vec<f32>> = pools
@@ -359,7 +349,10 @@ fn repeated_calls_with_shrinking_m_stay_correct() {
         .expect("case with m=300");
     let pool = pool(2);
     for kernel in Kernel::ALL {
-        let Ok(l) = layer(case, kernel) else { continue };
+        let Ok(l) = layer(case, kernel) else {
+            skip_kernel_or_fail(kernel, &format!("{kernel} shrinking m"), cpu_features());
+            continue;
+        };
         let mut big = vec![0.0f32; case.m * case.n];
         l.forward(&case.x, case.m, &mut big, &pool);
         let m = 5;
@@ -381,7 +374,10 @@ fn zero_rows_is_a_no_op() {
     let c = &cases()[0];
     let pool = pool(2);
     for kernel in Kernel::ALL {
-        let Ok(l) = layer(c, kernel) else { continue };
+        let Ok(l) = layer(c, kernel) else {
+            skip_kernel_or_fail(kernel, &format!("{kernel} zero rows"), cpu_features());
+            continue;
+        };
         let mut out: [f32; 0] = [];
         l.forward(&[], 0, &mut out, &pool);
     }
@@ -441,7 +437,7 @@ fn check_epilogues(kernel: Kernel) -> bool {
     let pool = pool(2);
     for case in cases() {
         let Ok(l) = layer(case, kernel) else {
-            eprintln!("SKIPPED {kernel} epilogues: not available here");
+            skip_kernel_or_fail(kernel, &format!("{kernel} epilogues"), cpu_features());
             return false;
         };
         let len = case.m * case.n;
@@ -516,10 +512,7 @@ fn epilogues_avx512() {
 #[test]
 fn epilogues_amx() {
     if !check_epilogues(Kernel::Bf16Amx) {
-        eprintln!(
-            "SKIPPED bf16 AMX epilogue test: this CPU/OS has no usable AMX ({})",
-            cpu_features()
-        );
+        skip_or_fail(Isa::Amx, "bf16 AMX epilogue test", cpu_features());
     }
 }
 
@@ -532,7 +525,14 @@ fn epilogues_do_not_depend_on_thread_count() {
         .find(|c| c.k == 1280 && c.n == 3840)
         .expect("case k=1280 n=3840");
     for kernel in Kernel::ALL {
-        let Ok(l) = layer(case, kernel) else { continue };
+        let Ok(l) = layer(case, kernel) else {
+            skip_kernel_or_fail(
+                kernel,
+                &format!("{kernel} epilogue thread counts"),
+                cpu_features(),
+            );
+            continue;
+        };
         for epi in [Epilogue::Gelu, Epilogue::AddTo] {
             let outs: Vec<Vec<f32>> = pools
                 .iter()
@@ -608,7 +608,7 @@ fn staged_inputs_equal_the_f32_path() {
                 PackedLinear::with_kernel(&w1, Some(&b1), k, n, kernel),
                 PackedLinear::with_kernel(&w2, None, n, n2, kernel),
             ) else {
-                eprintln!("SKIPPED {kernel}: not available here");
+                skip_kernel_or_fail(kernel, &format!("{kernel} staged inputs"), cpu_features());
                 break;
             };
             for epi in [Epilogue::Store, Epilogue::Gelu] {

@@ -922,7 +922,8 @@ mod tests {
             // picks AVX-512.
             let avx2 = cfg!(target_arch = "x86_64") && mgdt_kernels::cpu_features().avx2_fma;
             if !avx2 {
-                eprintln!("skipping the AVX2 build: the CPU has no AVX2 + FMA");
+                let isa = mgdt_kernels::require_isa::Isa::Avx2;
+                mgdt_kernels::require_isa::skip_or_fail(isa, "AVX2 build", "no AVX2 + FMA");
             }
             for build in [0, 1, 3] {
                 if build == 3 && !avx2 {
@@ -956,10 +957,9 @@ mod tests {
                 );
                 eprintln!("key size {ks}: bf16 tiles max abs error {worst:.2e}");
             } else {
-                eprintln!(
-                    "skipping the AMX tiles build: {}",
-                    mgdt_kernels::cpu_features()
-                );
+                let isa = mgdt_kernels::require_isa::Isa::Amx;
+                let f = mgdt_kernels::cpu_features();
+                mgdt_kernels::require_isa::skip_or_fail(isa, "AMX tiles build", f);
             }
         }
     }
@@ -989,6 +989,9 @@ mod tests {
                 // SAFETY: AVX2 and FMA checked above.
                 unsafe { layer_norm_rows_avx2(&x, &scale, &offset, &mut avx2, 0, rows) };
                 builds.push(("avx2", avx2));
+            } else {
+                let isa = mgdt_kernels::require_isa::Isa::Avx2;
+                mgdt_kernels::require_isa::skip_or_fail(isa, "AVX2 layer norm", "no AVX2 + FMA");
             }
             for (build, out) in &builds {
                 for r in 0..rows {

@@ -2,7 +2,9 @@
 """Independent NumPy reference for the target-return strategies of the `mtro` crate.
 
 Written from the formulas of the MTRO specification (DERD, BARP, the MGDT
-expert prior, the notebook's max-of-n rule, the classic fixed return) and the
+expert prior, the notebook's max-of-n rule, the classic fixed return, and the
+notebook's own kappa rule: its ``opt_weight`` added to the raw return logits
+before the return temperature, then the largest of n draws) and the
 MGDT notebook's action rule (top-percentile filter + softmax), on purpose in a
 different style from the Rust code (vectorised NumPy; the notebook rule as
 differences of powered CDFs instead of log-space expm1), so that the Rust
@@ -71,6 +73,14 @@ def kl(p: np.ndarray, q: np.ndarray) -> float:
     return float(np.sum(p[m] * (np.log(p[m]) - np.log(q[m]))))
 
 
+def max_of_n_law(p: np.ndarray, n: int) -> np.ndarray:
+    """Law of the largest of n iid draws from p: differences of powered CDFs."""
+    cdf = np.minimum(np.cumsum(p), 1.0)
+    pmax = cdf**n - np.concatenate([[0.0], cdf[:-1]]) ** n
+    pmax = np.maximum(pmax, 0.0)
+    return pmax / pmax.sum()
+
+
 def weighted(weight: float, logv: np.ndarray) -> np.ndarray:
     """weight * log v with a zero weight meaning 'term absent' (0 * -inf = 0)."""
     if weight == 0.0:
@@ -126,7 +136,13 @@ class RefStrategy:
         kap = log_kappa(self.k, self.p["kappa"])
         mgdt = kap + lp
         nm = self.name
-        if nm == "mgdt":
+        if nm == "mgdt" and self.p.get("kappa_rule", "paper") == "notebook":
+            # the notebook: logits + opt_weight * linspace(0, 1, K), then
+            # temperature * logits inside its sampler, then the max of n draws
+            z = (logits_f32.astype(np.float64) + kap) * self.p["inv_temp"]
+            pz = np.exp(log_normalise(z))
+            raw = safe_log(max_of_n_law(pz, self.p["notebook_samples"]))
+        elif nm == "mgdt":
             raw = mgdt
         elif nm == "naive":
             raw = self.log_derd + lp / self.alpha
@@ -137,11 +153,7 @@ class RefStrategy:
         elif nm == "mtro":
             raw = self.log_derd + lp / self.alpha + weighted(1 - 1 / self.alpha, self.log_prior)
         elif nm == "notebook":
-            cdf = np.minimum(np.cumsum(pm), 1.0)
-            ns = self.p["notebook_samples"]
-            pmax = cdf**ns - np.concatenate([[0.0], cdf[:-1]]) ** ns
-            pmax = np.maximum(pmax, 0.0)
-            raw = safe_log(pmax / pmax.sum())
+            raw = safe_log(max_of_n_law(pm, self.p["notebook_samples"]))
         elif nm == "fixed":
             # round half away from zero (the crate's documented rule)
             r = math.copysign(math.floor(abs(self.ret) + 0.5), self.ret)
@@ -218,7 +230,7 @@ def f32(a):
 
 
 DEFAULT = dict(kappa=10.0, l=20, inv_temp=0.75, kl_floor=1e-6, notebook_samples=128,
-               fixed_initial_return=None, return_min=-20)
+               fixed_initial_return=None, return_min=-20, kappa_rule="paper")
 
 STATS12 = {
     # 12 classes, returns -2..9; zeros in N (so Q needs its floor)
@@ -268,6 +280,13 @@ def strategy_cases():
                               dict(k12, notebook_samples=ns), None, sequences, "k12", rewards))
     cases.append(run_case("notebook/n128/k12-wide", "notebook", 12, k12, None, sequences,
                           "k12-wide", rewards))
+    # mgdt under the notebook's kappa rule (opt_weight = kappa before the temperature, max of n)
+    for ns, kappa in [(1, 10.0), (5, 3.5), (128, 10.0)]:
+        cases.append(run_case(f"mgdt/notebook-rule/n{ns}/kappa{kappa:g}/k12", "mgdt", 12,
+                              dict(k12, kappa_rule="notebook", notebook_samples=ns, kappa=kappa),
+                              None, sequences, "k12", rewards))
+    cases.append(run_case("mgdt/notebook-rule/n128/k12-masked", "mgdt", 12,
+                          dict(k12, kappa_rule="notebook"), None, sequences, "k12-masked", rewards))
     fixed_rewards = [0.0, 1.0, 3.0, -0.25, -7.0, 0.5, 1.0, 1.0, 1.0, 1.0]
     for init in [5, 9, 12, -1]:
         cases.append(run_case(f"fixed/init{init}/k12", "fixed", 12,
@@ -289,6 +308,8 @@ def strategy_cases():
         cases.append(run_case(f"{strat}/k120", strat, 120, DEFAULT,
                               stats120 if strat not in ("mgdt", "notebook") else None,
                               sequences, "k120", rew120, check_steps=check))
+    cases.append(run_case("mgdt/notebook-rule/k120", "mgdt", 120, dict(DEFAULT, kappa_rule="notebook"),
+                          None, sequences, "k120", rew120, check_steps=check))
     return sequences, cases
 
 

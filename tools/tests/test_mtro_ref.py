@@ -3,7 +3,8 @@
 - the committed fixture is what the reference generates now (floats to
   1e-11 relative: NumPy's last bits depend on the CPU);
 - the reference's exact notebook law agrees with the notebook's procedure
-  (128 draws, keep the largest) by Monte Carlo;
+  (128 draws, keep the largest) by Monte Carlo, also with the notebook's
+  own kappa rule (``opt_weight`` added before the return temperature);
 - a few identities of the formulas (hand-checkable) hold.
 """
 
@@ -77,6 +78,49 @@ def test_notebook_law_matches_monte_carlo():
         freq = np.bincount(draws, minlength=12) / trials
         # binomial standard error <= 0.0025; 5 sigma
         assert np.max(np.abs(freq - exact)) < 0.0125, (n, freq, exact)
+
+
+def notebook_ret_sample(rng, logits, opt_weight, temperature, num_samples):
+    """The public notebook's return sampler, step by step, in NumPy: the
+    optimality bias added to the raw logits, the logits repeated num_samples
+    times, a categorical draw of temperature * logits each (Gumbel-max, as
+    jax.random.categorical draws), the largest token kept."""
+    logits = logits.astype(np.float64)
+    if opt_weight > 0.0:
+        logits = logits + opt_weight * np.linspace(0.0, 1.0, logits.shape[-1])
+    scaled = temperature * np.repeat(logits[None, :], num_samples, axis=0)
+    gumbel = -np.log(-np.log(rng.uniform(size=scaled.shape)))
+    return np.argmax(scaled + gumbel, axis=-1).max()
+
+
+def test_notebook_kappa_rule_matches_the_notebooks_procedure():
+    rng = np.random.default_rng(11)
+    logits = mtro_ref.f32(rng.normal(0.0, 2.0, 12))
+    for n, kappa in ((1, 10.0), (128, 10.0), (5, 3.5)):
+        params = dict(mtro_ref.DEFAULT, notebook_samples=n, kappa=kappa, kappa_rule="notebook")
+        exact = mtro_ref.RefStrategy("mgdt", 12, params, None).target(logits)["p_target"]
+        trials = 20000
+        draws = [notebook_ret_sample(rng, logits, kappa, 0.75, n) for _ in range(trials)]
+        freq = np.bincount(draws, minlength=12) / trials
+        # binomial standard error <= 0.0036; 5 sigma
+        assert np.max(np.abs(freq - exact)) < 0.018, (n, kappa, freq, exact)
+
+
+def test_notebook_kappa_rule_is_an_effective_kappa_times_the_temperature():
+    # one draw: softmax(0.75 (z + 10 lin)) = the paper's rule with kappa 7.5
+    rng = np.random.default_rng(12)
+    logits = mtro_ref.f32(rng.normal(0.0, 2.0, 12))
+    nb = mtro_ref.RefStrategy("mgdt", 12, dict(mtro_ref.DEFAULT, notebook_samples=1, kappa_rule="notebook"),
+                              None).target(logits)["p_target"]
+    paper75 = mtro_ref.RefStrategy("mgdt", 12, dict(mtro_ref.DEFAULT, kappa=7.5), None).target(logits)["p_target"]
+    paper10 = mtro_ref.RefStrategy("mgdt", 12, mtro_ref.DEFAULT, None).target(logits)["p_target"]
+    np.testing.assert_allclose(nb, paper75, rtol=0, atol=1e-14)
+    assert np.max(np.abs(nb - paper10)) > 1e-3
+    # 128 draws move the mass further up than one draw
+    nb128 = mtro_ref.RefStrategy("mgdt", 12, dict(mtro_ref.DEFAULT, kappa_rule="notebook"), None).target(
+        logits)["p_target"]
+    r = np.arange(12)
+    assert nb128 @ r > nb @ r
 
 
 def test_percentile_is_mean_of_9th_and_10th_for_18_logits():

@@ -117,7 +117,7 @@ mod trace;
 pub use error::Error;
 pub use grid::ReturnGrid;
 pub use strategy::{
-    build_strategy, BuiltinStrategy, StrategyKind, StrategyParams, Target, TargetReturnStrategy,
-    STRATEGY_NAMES,
+    build_strategy, BuiltinStrategy, KappaRule, StrategyKind, StrategyParams, Target,
+    TargetReturnStrategy, STRATEGY_NAMES,
 };
 pub use trace::TraceRecord;

@@ -202,6 +202,54 @@ impl FromStr for StrategyKind {
     }
 }
 
+/// Where MGDT's expert prior enters the `mgdt` strategy.
+///
+/// The two differ by more than the order of two terms: with kappa 10 and
+/// inverse temperature 0.75 the notebook's prior is effectively 7.5, and it
+/// keeps the largest of `notebook_samples` draws instead of one draw.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum KappaRule {
+    /// The MGDT paper's rule (default): `log_kappa + logp_model`, the
+    /// prior added after the return inverse temperature, one draw.
+    #[default]
+    Paper,
+    /// The public notebook with its `opt_weight` set to kappa: the prior
+    /// added to the raw logits, then the inverse temperature, then the
+    /// largest of `notebook_samples` draws:
+    /// `max of n draws from softmax(inv_temp * (logits + log_kappa))`.
+    /// Only `mgdt` has it (`mtro-no-derd` refuses it; `notebook` is the
+    /// notebook with `opt_weight` 0 and uses no kappa).
+    Notebook,
+}
+
+impl KappaRule {
+    /// The name used by `--kappa-rule` and in JSON (`paper`, `notebook`).
+    pub fn name(self) -> &'static str {
+        match self {
+            KappaRule::Paper => "paper",
+            KappaRule::Notebook => "notebook",
+        }
+    }
+}
+
+impl fmt::Display for KappaRule {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for KappaRule {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self, Error> {
+        match s {
+            "paper" => Ok(KappaRule::Paper),
+            "notebook" => Ok(KappaRule::Notebook),
+            _ => Err(invalid("kappa_rule", "paper or notebook", format!("{s:?}"))),
+        }
+    }
+}
+
 /// Parameters of the strategies, with the spec's defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StrategyParams {
@@ -219,6 +267,9 @@ pub struct StrategyParams {
     pub notebook_samples: u32,
     /// `fixed`'s initial return (required by `fixed`, ignored otherwise).
     pub fixed_initial_return: Option<i32>,
+    /// Where `mgdt`'s expert prior enters (default: the paper's rule).
+    #[serde(default)]
+    pub kappa_rule: KappaRule,
 }
 
 impl Default for StrategyParams {
@@ -231,6 +282,7 @@ impl Default for StrategyParams {
             kl_floor: 1e-6,
             notebook_samples: 128,
             fixed_initial_return: None,
+            kappa_rule: KappaRule::Paper,
         }
     }
 }
@@ -430,6 +482,13 @@ impl BuiltinStrategy {
         stats: Option<&OfflineStats>,
     ) -> Result<BuiltinStrategy, Error> {
         params.validate()?;
+        if params.kappa_rule == KappaRule::Notebook && kind == StrategyKind::MtroNoDerd {
+            return Err(invalid(
+                "kappa_rule",
+                "paper for mtro-no-derd (the notebook's rule is defined for mgdt only)",
+                "notebook",
+            ));
+        }
         let offline = if kind.needs_stats() {
             let stats = stats.ok_or_else(|| Error::MissingStats {
                 strategy: kind.name().into(),
@@ -578,6 +637,16 @@ impl TargetReturnStrategy for BuiltinStrategy {
             w
         };
         let mut w = match self.kind {
+            StrategyKind::Mgdt if self.params.kappa_rule == KappaRule::Notebook => {
+                let mut z: Vec<f64> = return_logits
+                    .iter()
+                    .zip(&self.log_kappa)
+                    .map(|(&l, &prior)| self.params.return_inv_temp * (f64::from(l) + prior))
+                    .collect();
+                let ok = log_normalise(&mut z);
+                debug_assert!(ok, "checked: a finite logit exists");
+                log_max_of_n(&z, self.params.notebook_samples)
+            }
             StrategyKind::Mgdt => mgdt(),
             StrategyKind::Naive | StrategyKind::MtroNoBarp | StrategyKind::Mtro => {
                 let off = self.offline.as_ref().expect("checked at build");

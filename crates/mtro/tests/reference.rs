@@ -8,7 +8,7 @@
 //! percentile bit for bit (NumPy's float32 arithmetic).
 
 use mtro::stats::OfflineStats;
-use mtro::{build_strategy, ReturnGrid, StrategyParams};
+use mtro::{build_strategy, KappaRule, ReturnGrid, StrategyParams};
 use serde_json::Value;
 
 fn fixture() -> Value {
@@ -77,6 +77,7 @@ fn params_of(case: &Value) -> StrategyParams {
         kl_floor: num(&p["kl_floor"]),
         notebook_samples: p["notebook_samples"].as_u64().unwrap() as u32,
         fixed_initial_return: p["fixed_initial_return"].as_i64().map(|v| v as i32),
+        kappa_rule: p["kappa_rule"].as_str().unwrap().parse().unwrap(),
     }
 }
 
@@ -166,6 +167,12 @@ fn fixture_covers_the_required_situations() {
     // alpha = 1 before step l + 1 and > 1 after
     assert!(steps(&|_, s| s["alpha"].as_f64() == Some(1.0) && s["kl"].is_null()) > 0);
     assert!(steps(&|_, s| s["alpha"].as_f64().is_some_and(|a| a > 1.0)) > 0);
+    // mgdt under the notebook's kappa rule, one draw and the max of several
+    for n in [1, 5, 128] {
+        assert!(cases.iter().any(|c| c["strategy"] == "mgdt"
+            && c["params"]["kappa_rule"] == "notebook"
+            && c["params"]["notebook_samples"] == n));
+    }
     // zeros in Q: stats with N = 0 classes are used by BARP strategies
     assert!(cases
         .iter()
@@ -192,4 +199,73 @@ fn action_rule_matches_numpy_reference() {
         let p: Vec<f64> = p.iter().map(|&v| f64::from(v)).collect();
         close_vec(&format!("action case {i}"), &p, &nums(&c["p"]), 1e-7);
     }
+}
+
+/// The notebook's kappa rule: effective kappa `inv_temp * kappa` for one
+/// draw, defined for `mgdt` only, named `paper` / `notebook`.
+#[test]
+fn notebook_kappa_rule_is_the_tempered_prior_and_only_for_mgdt() {
+    let logits: Vec<f32> = (0..120)
+        .map(|i| ((i * 37 % 17) as f32) * 0.3 - 2.0)
+        .collect();
+    let nb1 = StrategyParams {
+        kappa_rule: KappaRule::Notebook,
+        notebook_samples: 1,
+        ..StrategyParams::default()
+    };
+    let paper75 = StrategyParams {
+        kappa: 7.5,
+        ..StrategyParams::default()
+    };
+    let a = build_strategy("mgdt", &nb1, None)
+        .unwrap()
+        .target_distribution(&logits)
+        .unwrap();
+    let b = build_strategy("mgdt", &paper75, None)
+        .unwrap()
+        .target_distribution(&logits)
+        .unwrap();
+    close_vec(
+        "notebook rule, 1 draw vs kappa 7.5",
+        &a.p_target,
+        &b.p_target,
+        1e-12,
+    );
+    assert_eq!(a.p_model, b.p_model, "P_model is the model's either way");
+    let paper = build_strategy("mgdt", &StrategyParams::default(), None)
+        .unwrap()
+        .target_distribution(&logits)
+        .unwrap();
+    let diff = a
+        .p_target
+        .iter()
+        .zip(&paper.p_target)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max);
+    assert!(diff > 1e-3, "the rules differ: {diff}");
+    let nb = StrategyParams {
+        kappa_rule: KappaRule::Notebook,
+        ..StrategyParams::default()
+    };
+    let msg = build_strategy("mtro-no-derd", &nb, None)
+        .err()
+        .expect("mtro-no-derd refuses the notebook rule")
+        .to_string();
+    assert!(msg.contains("kappa_rule") && msg.contains("mgdt"), "{msg}");
+    assert!(build_strategy("notebook", &nb, None).is_ok());
+    assert_eq!(
+        "notebook".parse::<KappaRule>().unwrap(),
+        KappaRule::Notebook
+    );
+    assert_eq!("paper".parse::<KappaRule>().unwrap(), KappaRule::default());
+    let msg = "Paper".parse::<KappaRule>().unwrap_err().to_string();
+    assert!(
+        msg.contains("paper or notebook") && msg.contains("\"Paper\""),
+        "{msg}"
+    );
+    // settings files written before the field existed read as the paper's rule
+    let mut v = serde_json::to_value(StrategyParams::default()).unwrap();
+    v.as_object_mut().unwrap().remove("kappa_rule");
+    let back: StrategyParams = serde_json::from_value(v).unwrap();
+    assert_eq!(back.kappa_rule, KappaRule::Paper);
 }

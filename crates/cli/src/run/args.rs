@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use mtro::StrategyParams;
+use mtro::{KappaRule, StrategyParams};
 use mtro_engine::Sampling;
 
 use super::work::Shard;
@@ -175,6 +175,11 @@ pub struct RunArgs {
     /// MGDT's expert weight kappa (mgdt, mtro-no-derd).
     #[arg(long, default_value_t = StrategyParams::default().kappa)]
     pub kappa: f64,
+    /// Where mgdt's prior enters: `paper` (kappa added after the return inverse
+    /// temperature, one draw) or `notebook` (the public notebook's opt_weight:
+    /// added to the raw logits, then the temperature, largest of --notebook-samples draws).
+    #[arg(long, default_value_t = StrategyParams::default().kappa_rule, value_parser = parse_kappa_rule)]
+    pub kappa_rule: KappaRule,
     /// BARP's l: steps 1..=l keep alpha = 1, alpha is set after step l.
     #[arg(long, visible_alias = "l", default_value_t = StrategyParams::default().barp_steps)]
     pub barp_steps: usize,
@@ -207,6 +212,10 @@ pub struct RunArgs {
     pub rom_dir: Option<PathBuf>,
 }
 
+fn parse_kappa_rule(s: &str) -> Result<KappaRule, String> {
+    s.parse().map_err(|e: mtro::Error| e.to_string())
+}
+
 impl RunArgs {
     /// The strategy parameters of the flags (the grid is the model's).
     pub fn strategy_params(&self) -> StrategyParams {
@@ -217,6 +226,7 @@ impl RunArgs {
             kl_floor: self.kl_floor,
             notebook_samples: self.notebook_samples,
             fixed_initial_return: self.fixed_initial_return,
+            kappa_rule: self.kappa_rule,
             ..StrategyParams::default()
         }
     }

@@ -297,8 +297,27 @@ pub struct Agent {
 
 impl Agent {
     /// Starts a new episode; the next [`Agent::step`] takes its first frame.
+    ///
+    /// The random draws continue where the last episode left them, so an
+    /// episode's draws depend on how long the earlier ones were. For
+    /// episodes that replay one by one, use [`Agent::reset_episode`].
     pub fn reset(&mut self) {
         self.state.reset(None);
+        self.last = None;
+        self.started = false;
+    }
+
+    /// Starts episode `episode_index` of a run seeded `run_seed`: as
+    /// [`Agent::reset`], and the draws restart from
+    /// [`EvalAgent::episode_rng_seed`]`(run_seed, episode_index)`, the seed
+    /// `mtro-run --seed run_seed` gives that episode. Episode `k` then draws
+    /// the same numbers whatever came before it (given the same frames and
+    /// rewards); call it before every episode, the first included.
+    ///
+    /// [`EvalAgent::episode_rng_seed`]: crate::EvalAgent::episode_rng_seed
+    pub fn reset_episode(&mut self, run_seed: u64, episode_index: u64) {
+        let seed = crate::EvalAgent::episode_rng_seed(run_seed, episode_index);
+        self.state.reset(Some(seed));
         self.last = None;
         self.started = false;
     }

@@ -206,3 +206,70 @@ fn return_logits_reused_from_the_previous_step_are_the_window_first_frames() {
         );
     }
 }
+
+/// Plays one episode of `steps` steps from `reset_or_seed` (None: plain
+/// `reset`) and returns its (target return, full action) draws.
+fn play_episode(agent: &mut Agent, reset_to: Option<(u64, u64)>, steps: usize) -> Vec<(i32, u8)> {
+    match reset_to {
+        Some((run_seed, k)) => agent.reset_episode(run_seed, k),
+        None => agent.reset(),
+    }
+    (0..steps)
+        .map(|i| {
+            let f = frame(i % 5);
+            agent
+                .step(obs(&f, if i % 3 == 1 { 1.0 } else { 0.0 }))
+                .unwrap();
+            let d = agent.last_decision().unwrap();
+            (d.target_return, d.action.full)
+        })
+        .collect()
+}
+
+/// `reset_episode(seed, k)` makes episode k's draws independent of the
+/// episodes before it (two runs with different episode lengths agree on
+/// episode 2), and equal to mtro-run's: a policy state reseeded with
+/// `EvalAgent::episode_rng_seed(seed, 2)` on the same windows draws the same.
+/// Plain `reset` keeps one stream, so there episode 2 differs.
+#[test]
+fn reset_episode_makes_episode_k_reproducible() {
+    let e = engine();
+    let spec = AgentSpec::new("Breakout", StrategySpec::named("mgdt")).with_seed(9);
+    let (seed, k, steps) = (42u64, 2u64, 12);
+    let mut a = e.agent(spec.clone()).unwrap();
+    let mut b = e.agent(spec.clone()).unwrap();
+    for (i, (la, lb)) in [(7, 3), (2, 11)].into_iter().enumerate() {
+        play_episode(&mut a, Some((seed, i as u64)), la);
+        play_episode(&mut b, Some((seed, i as u64)), lb);
+    }
+    let ep_a = play_episode(&mut a, Some((seed, k)), steps);
+    let ep_b = play_episode(&mut b, Some((seed, k)), steps);
+    assert_eq!(ep_a, ep_b, "episode {k} after different episode lengths");
+    // mtro-run's per-episode seed on the same windows.
+    let mut c = e.agent(spec.clone()).unwrap();
+    let mut state = e.policy_state(&spec).unwrap();
+    state.reset(Some(mtro_engine::EvalAgent::episode_rng_seed(seed, k)));
+    c.reset_episode(seed, k);
+    for (i, want) in ep_a.iter().enumerate() {
+        let f = frame(i % 5);
+        c.step(obs(&f, if i % 3 == 1 { 1.0 } else { 0.0 })).unwrap();
+        let d = e
+            .decide(&[c.window()], &mut [&mut state])
+            .unwrap()
+            .remove(0);
+        assert_eq!(&(d.target_return, d.action.full), want, "step {}", i + 1);
+        state.observe_reward(if (i + 1) % 3 == 1 { 1.0 } else { 0.0 });
+    }
+    // Without reseeding, episode 2 depends on the lengths of episodes 0 and 1.
+    let mut a = e.agent(spec.clone()).unwrap();
+    let mut b = e.agent(spec).unwrap();
+    for (la, lb) in [(7, 3), (2, 11)] {
+        play_episode(&mut a, None, la);
+        play_episode(&mut b, None, lb);
+    }
+    assert_ne!(
+        play_episode(&mut a, None, steps),
+        play_episode(&mut b, None, steps),
+        "plain reset continues one stream"
+    );
+}

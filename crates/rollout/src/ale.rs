@@ -114,11 +114,11 @@ impl Ale {
             height: 0,
             minimal: Vec::new(),
         };
-        ale.load(opts);
+        ale.load(opts)?;
         Ok(ale)
     }
 
-    fn load(&mut self, opts: AleOptions) {
+    fn load(&mut self, opts: AleOptions) -> Result<()> {
         let _setup = setup_lock();
         let set_int = |p, k: &str, v: i32| {
             let k = CString::new(k).expect("static key");
@@ -144,14 +144,14 @@ impl Ale {
             ale_sys::getMinimalActionSet(self.ptr, buf.as_mut_ptr());
             self.minimal = buf.into_iter().map(|a| a as u8).collect();
         }
+        check_minimal_action_set(self.game, &self.minimal, &self.path_buf)
     }
 
     /// Reloads the ROM with new options (a new seed): the emulator and its
     /// random generator start afresh, as after [`Ale::new`].
     pub fn reload(&mut self, opts: AleOptions) -> Result<()> {
         check_opts(&opts)?;
-        self.load(opts);
-        Ok(())
+        self.load(opts)
     }
 
     /// The game the ROM's name maps to.
@@ -244,6 +244,25 @@ impl Ale {
         // SAFETY: `out` holds exactly width*height*3 bytes, what ALE writes.
         unsafe { ale_sys::getScreenRGB(self.ptr, out.as_mut_ptr()) };
         Ok(())
+    }
+}
+
+/// Checks the minimal action set the emulator reports for the ROM at
+/// `rom` against `game`'s embedded table, which the action mapping
+/// ([`Game::to_minimal`]) uses; [`Ale::new`] and [`Ale::reload`] call it.
+/// ALE 0.6 takes the set from its own per-game settings, chosen by the ROM's
+/// file name, so a mismatch means an emulator build or a table that is not
+/// the one the mapping was written for.
+pub fn check_minimal_action_set(game: &Game, reported: &[u8], rom: &Path) -> Result<()> {
+    if reported == game.minimal_actions {
+        Ok(())
+    } else {
+        Err(RolloutError::ActionSetMismatch {
+            game: game.name,
+            path: rom.to_path_buf(),
+            reported: reported.to_vec(),
+            table: game.minimal_actions.to_vec(),
+        })
     }
 }
 

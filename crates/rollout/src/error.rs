@@ -46,6 +46,19 @@ pub enum RolloutError {
         /// What is wrong with it.
         reason: String,
     },
+    /// The minimal action set the loaded ROM reports differs from the
+    /// embedded table the action mapping uses.
+    #[error("{game}: the ROM {path} reports the minimal action set [{}], but the embedded table (crates/rollout/data/minimal-action-sets.tsv) has [{}]; the actions would be mapped wrongly. Use the ROMs of ale-py 0.12.1 (tools/setup.sh) or fix the table", names(.reported), names(.table))]
+    ActionSetMismatch {
+        /// MGDT game name.
+        game: &'static str,
+        /// The ROM file.
+        path: PathBuf,
+        /// The set the emulator reports (full-set action ids).
+        reported: Vec<u8>,
+        /// The embedded table's set (full-set action ids).
+        table: Vec<u8>,
+    },
     /// A frame, buffer or parameter of the wrong shape or value.
     #[error("invalid input: {0}")]
     InvalidInput(String),
@@ -69,6 +82,19 @@ pub enum RolloutError {
     /// An environment worker thread stopped unexpectedly.
     #[error("environment worker stopped: {0}")]
     Worker(String),
+}
+
+fn names(actions: &[u8]) -> String {
+    actions
+        .iter()
+        .map(
+            |&a| match crate::games::FULL_ACTION_NAMES.get(usize::from(a)) {
+                Some(n) => format!("{n} ({a})"),
+                None => format!("unknown action {a}"),
+            },
+        )
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 fn suggest(s: &[&'static str]) -> String {

@@ -106,7 +106,14 @@ fn runtime_minimal_sets_match_the_table_and_the_fixture() {
             );
         }
         if let Ok(path) = roms::find_rom(game, None) {
-            let ale = Ale::new(&path, AleOptions::default()).unwrap();
+            // Ale::new checks the ROM's set against the table on every load.
+            let mut ale = Ale::new(&path, AleOptions::default())
+                .unwrap_or_else(|e| panic!("{}: {e}", game.name));
+            ale.reload(AleOptions {
+                seed: 2,
+                ..AleOptions::default()
+            })
+            .unwrap_or_else(|e| panic!("{}: {e}", game.name));
             assert_eq!(
                 ale.minimal_action_set(),
                 game.minimal_actions,
@@ -122,6 +129,41 @@ fn runtime_minimal_sets_match_the_table_and_the_fixture() {
     assert_eq!(
         checked, 60,
         "all 60 ROMs should be installed (tools/setup.sh)"
+    );
+}
+
+/// The load-time check: a table that is not the ROM's set is a clear
+/// error naming the game, the ROM and both sets (fed a wrong table here;
+/// every shipped game passes it with the real ROMs in the test above, since
+/// `Ale::new` runs it on each load).
+#[test]
+fn a_minimal_set_other_than_the_roms_is_an_error() {
+    let real = games::lookup("Breakout").unwrap();
+    let path = rom("Breakout");
+    let ale = Ale::new(&path, AleOptions::default()).unwrap();
+    assert!(rollout::ale::check_minimal_action_set(real, ale.minimal_action_set(), &path).is_ok());
+    let wrong = games::Game {
+        minimal_actions: &[0, 1, 4, 3],
+        ..real.clone()
+    };
+    let e = rollout::ale::check_minimal_action_set(&wrong, ale.minimal_action_set(), &path)
+        .unwrap_err();
+    assert!(matches!(e, RolloutError::ActionSetMismatch { .. }), "{e:?}");
+    let msg = e.to_string();
+    for part in [
+        "Breakout",
+        "breakout.bin",
+        "[NOOP (0), FIRE (1), RIGHT (3), LEFT (4)]",
+        "[NOOP (0), FIRE (1), LEFT (4), RIGHT (3)]",
+    ] {
+        assert!(msg.contains(part), "{part:?} missing from: {msg}");
+    }
+    let shorter = games::Game {
+        minimal_actions: &[0, 1, 3],
+        ..real.clone()
+    };
+    assert!(
+        rollout::ale::check_minimal_action_set(&shorter, ale.minimal_action_set(), &path).is_err()
     );
 }
 

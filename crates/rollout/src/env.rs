@@ -193,8 +193,14 @@ impl AtariEnv {
     /// One agent step with full-set action `full_action` (mapped to the
     /// game's minimal set, NOOP when absent): `frame_skip` emulator frames,
     /// rewards summed, stopping early at game over; the screens of the last
-    /// two frames are max-pooled. As in dopamine, a step cut short by game
-    /// over keeps the screens of the previous step in the pool buffers.
+    /// two frames are max-pooled. In dopamine's order (`AtariPreprocessing.step`
+    /// since dopamine-rl 4.0.5, what the MGDT notebook installs): each frame
+    /// of the last two is read into its pool buffer, then the step stops if
+    /// the game is over. So a game that ends on the step's frame 3 or 4 has
+    /// its final screen in the pooled frame; a buffer the step did not reach
+    /// keeps the previous step's screen. (Dopamine up to 4.0.2, which wrote
+    /// the DQN Replay Dataset, stopped before reading; no model frame of the
+    /// dataset comes from a terminal step.)
     pub fn step(&mut self, full_action: u8) -> Result<StepOutcome> {
         if full_action as usize >= crate::games::NUM_FULL_ACTIONS {
             return Err(RolloutError::InvalidAction {
@@ -212,14 +218,14 @@ impl AtariEnv {
                 self.lives_lost += (self.lives - lives) as u32;
             }
             self.lives = lives;
-            if self.ale.game_over() {
-                game_over = true;
-                break;
-            }
             if t + 2 >= skip {
                 // With no frame skip there is nothing to pool: keep the one screen.
                 let slot = if skip == 1 { 0 } else { t + 2 - skip };
                 self.ale.screen_grayscale(&mut self.screens[slot])?;
+            }
+            if self.ale.game_over() {
+                game_over = true;
+                break;
             }
         }
         self.steps += 1;

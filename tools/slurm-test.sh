@@ -26,7 +26,9 @@
 # `cargo build --release -p mtro-cli --bin mtro-run --bin mtro-stats`.
 # Environment: SLURM_TEST_PORT (slurmctld's port, slurmd's is the next;
 # default 16817), SLURM_TEST_TIMEOUT (seconds for the whole array and the
-# report, default 1500).
+# report, default 1500), SLURM_TEST_MAX_STEPS (the episodes' step cap,
+# default 3000), SLURM_TEST_MID_WAIT (seconds a task has run when it is
+# requeued by hand, default 8).
 set -euo pipefail
 
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)

@@ -68,13 +68,7 @@ mkdir -p "$RUN"
 # The task's state as slurmctld sees it (empty if it cannot be asked).
 job_state() { { scontrol show job -o "$task" 2>/dev/null || true; } | sed -n 's/.*JobState=\([A-Z_]*\).*/\1/p'; }
 
-log "mtro-run --shard ${SLURM_ARRAY_TASK_ID}/${SHARDS} --out $out --resume"
-# In the background, so that this shell can take Slurm's SIGTERM (bash runs
-# a trap only between commands; `wait` is interrupted by it).
-"$MTRO_RUN" "${flags[@]}" --threads "${SLURM_CPUS_PER_TASK:-1}" \
-  --shard "${SLURM_ARRAY_TASK_ID}/${SHARDS}" --out "$out" --resume &
-child=$!
-
+child=
 signals=0
 # shellcheck disable=SC2317 # called by the TERM trap
 on_term() {
@@ -83,8 +77,8 @@ on_term() {
   state=$(job_state)
   if [ "$state" = RUNNING ]; then
     # --signal=B:TERM reaches this shell only: pass it on.
-    log "SIGTERM while the job is RUNNING (time limit near, or pre-emption): forwarding it to mtro-run (pid $child)"
-    kill -TERM "$child" 2>/dev/null || true
+    log "SIGTERM while the job is RUNNING (time limit near, or pre-emption): forwarding it to mtro-run${child:+ (pid $child)}"
+    [ -z "$child" ] || kill -TERM "$child" 2>/dev/null || true
   else
     # Cancel, requeue and the hard time limit signal every process of the
     # job (state COMPLETING); a second SIGTERM would stop mtro-run at once.
@@ -92,6 +86,15 @@ on_term() {
   fi
 }
 trap on_term TERM
+
+log "mtro-run --shard ${SLURM_ARRAY_TASK_ID}/${SHARDS} --out $out --resume"
+# In the background, so that this shell can take Slurm's SIGTERM (bash runs
+# a trap only between commands; `wait` is interrupted by it).
+"$MTRO_RUN" "${flags[@]}" --threads "${SLURM_CPUS_PER_TASK:-1}" \
+  --shard "${SLURM_ARRAY_TASK_ID}/${SHARDS}" --out "$out" --resume &
+child=$!
+# A SIGTERM that came before mtro-run existed.
+if [ "$signals" -gt 0 ] && [ "$(job_state)" = RUNNING ]; then kill -TERM "$child" 2>/dev/null || true; fi
 
 # Wait for mtro-run's own exit status: a trap interrupts `wait` (status
 # 128+15), after which mtro-run still runs and is waited for again.

@@ -47,6 +47,7 @@ mod avx2;
 mod avx512;
 mod bf16;
 mod cpu;
+pub mod int8;
 mod pool;
 mod portable;
 mod scratch;

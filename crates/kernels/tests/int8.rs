@@ -1,0 +1,302 @@
+//! The int8 (W8A8) layer: every integer kernel against a scalar i32
+//! reference with exact equality, the f32 finish against an f64
+//! computation of the dequantized product, and the whole layer against
+//! the f32 product within the quantization error.
+//!
+//! A kernel this CPU lacks is skipped with a message ([`skip`]); the
+//! portable kernel runs everywhere and never skips.
+
+use mgdt_kernels::int8::{quantize_row, quantize_weights, Int8Kernel, QuantLinear};
+use mgdt_kernels::{gelu_tanh, Epilogue, Pool};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Reports a kernel test skipped because the CPU lacks the kernel. One
+/// place, so a later switch can turn skips into failures.
+fn skip(kernel: Int8Kernel, reason: &str) {
+    eprintln!("SKIPPED {kernel}: {reason}");
+}
+
+/// The kernels this machine runs (the skipped ones reported).
+fn available() -> Vec<Int8Kernel> {
+    let mut v = Vec::new();
+    for k in Int8Kernel::ALL {
+        match k.supported() {
+            Ok(()) => v.push(k),
+            Err(reason) => skip(k, reason),
+        }
+    }
+    assert!(v.contains(&Int8Kernel::Portable), "the portable kernel must always run");
+    v
+}
+
+fn gaussian(rng: &mut ChaCha8Rng, len: usize, sd: f32) -> Vec<f32> {
+    (0..len)
+        .map(|_| {
+            // Box-Muller: enough for test data.
+            let u: f32 = rng.random_range(1e-7f32..1.0);
+            let v: f32 = rng.random_range(0.0f32..1.0);
+            sd * (-2.0 * u.ln()).sqrt() * (std::f32::consts::TAU * v).cos()
+        })
+        .collect()
+}
+
+/// `sum_k a[i, k] * q[k, j]` in i64, checked to fit i32.
+fn reference_i32(a: &[i8], q: &[i8], m: usize, k: usize, n: usize) -> Vec<i32> {
+    let mut out = vec![0i32; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            let s: i64 = (0..k)
+                .map(|p| i64::from(a[i * k + p]) * i64::from(q[p * n + j]))
+                .sum();
+            out[i * n + j] = i32::try_from(s).expect("reference sum fits i32");
+        }
+    }
+    out
+}
+
+/// Shapes around every block edge: rows 1..MR+1 and past a 96-row unit,
+/// k not a multiple of 4 or 64 and past a 1024-value K block, columns
+/// past a 16-column panel and a 64-column group.
+const SHAPES: [(usize, usize, usize); 10] = [
+    (1, 1, 1),
+    (3, 5, 17),
+    (4, 64, 16),
+    (5, 100, 65),
+    (17, 260, 130),
+    (33, 1030, 64),
+    (97, 300, 200),
+    (154, 1280, 70),
+    (16, 2051, 31),
+    (113, 5120, 48),
+];
+
+#[test]
+fn integer_core_is_exact_for_every_kernel() {
+    let mut rng = ChaCha8Rng::seed_from_u64(19);
+    let pools: Vec<Pool> = [1, 2, 3].iter().map(|&t| Pool::new(t).unwrap()).collect();
+    for kernel in available() {
+        for &(m, k, n) in &SHAPES {
+            let w = gaussian(&mut rng, k * n, 0.02);
+            let (q, _) = quantize_weights(&w, k, n);
+            // Any i8, -128 included (the AVX2 proof allows |a| <= 128).
+            let a: Vec<i8> = (0..m * k).map(|_| rng.random::<i8>()).collect();
+            let want = reference_i32(&a, &q, m, k, n);
+            let layer = QuantLinear::with_kernel(&w, None, k, n, kernel).unwrap();
+            for pool in &pools {
+                let mut got = vec![7i32; m * n];
+                layer.gemm_i32(&a, m, &mut got, pool);
+                assert!(
+                    got == want,
+                    "{kernel} m={m} k={k} n={n} threads={}: first mismatch at {:?}",
+                    pool.threads(),
+                    got.iter().zip(&want).position(|(g, w)| g != w)
+                );
+            }
+        }
+    }
+}
+
+/// The largest sums the kernels can meet: every pair of products at
+/// +-128 x +-127 with the same sign (the bound of the AVX2 kernel's i16
+/// pair sums), over the longest K of the model and over K = MAX_K.
+#[test]
+fn extreme_operands_do_not_saturate() {
+    let pool = Pool::new(2).unwrap();
+    for kernel in available() {
+        for k in [5120, mgdt_kernels::int8::MAX_K] {
+            let n = 32;
+            // Columns alternate all +1 / all -1 weights (quantized to +-127)
+            // and mixed signs.
+            let w: Vec<f32> = (0..k * n)
+                .map(|i| {
+                    let (p, j) = (i / n, i % n);
+                    match j % 4 {
+                        0 => 1.0,
+                        1 => -1.0,
+                        2 => if p % 2 == 0 { 1.0 } else { -1.0 },
+                        _ => if (p / 2) % 2 == 0 { -1.0 } else { 1.0 },
+                    }
+                })
+                .collect();
+            let (q, _) = quantize_weights(&w, k, n);
+            assert!(q.iter().all(|&v| v == 127 || v == -127));
+            for fill in [[-128i8, -128], [127, 127], [-128, 127], [127, -128]] {
+                let m = 5;
+                let a: Vec<i8> = (0..m * k).map(|i| fill[(i % k) % 2]).collect();
+                let want = reference_i32(&a, &q, m, k, n);
+                let layer = QuantLinear::with_kernel(&w, None, k, n, kernel).unwrap();
+                let mut got = vec![0i32; m * n];
+                layer.gemm_i32(&a, m, &mut got, &pool);
+                assert_eq!(got, want, "{kernel} k={k} activations {fill:?}");
+            }
+        }
+    }
+}
+
+/// The f32 finish: `acc as f32 * (s_row * s_col) + b` is within 3 f32
+/// roundings of the f64 value of the dequantized product (the conversion
+/// of `acc`, the scale product, the multiply, then the bias add: each
+/// relative 2^-24 of its result), Gelu and AddTo give exactly
+/// `gelu_tanh` of / the residual plus the Store value, and every kernel
+/// and thread count gives the same bits.
+#[test]
+fn dequantized_epilogue_matches_f64() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let pools: Vec<Pool> = [1, 3].iter().map(|&t| Pool::new(t).unwrap()).collect();
+    let kernels = available();
+    for &(m, k, n) in &SHAPES {
+        let w = gaussian(&mut rng, k * n, 0.03);
+        let b = gaussian(&mut rng, n, 0.5);
+        let x = gaussian(&mut rng, m * k, 1.0);
+        let (q, cs) = quantize_weights(&w, k, n);
+        let mut a = vec![0i8; m * k];
+        let rs: Vec<f32> = (0..m)
+            .map(|i| quantize_row(&x[i * k..(i + 1) * k], &mut a[i * k..(i + 1) * k]))
+            .collect();
+        let acc = reference_i32(&a, &q, m, k, n);
+        let portable = QuantLinear::with_kernel(&w, Some(&b), k, n, Int8Kernel::Portable).unwrap();
+        let mut store = vec![0.0f32; m * n];
+        portable.forward(&x, m, &mut store, &pools[0], Epilogue::Store);
+        for i in 0..m {
+            for j in 0..n {
+                let exact = f64::from(acc[i * n + j]) * f64::from(rs[i]) * f64::from(cs[j]);
+                let want = exact + f64::from(b[j]);
+                let bound = 3.0 * f64::from(f32::EPSILON / 2.0) * (exact.abs() + want.abs()) + 1e-30;
+                let got = f64::from(store[i * n + j]);
+                assert!(
+                    (got - want).abs() <= bound,
+                    "m={m} k={k} n={n} at ({i}, {j}): {got} vs f64 {want} (bound {bound:e})"
+                );
+            }
+        }
+        let resid = gaussian(&mut rng, m * n, 10.0);
+        for &kernel in &kernels {
+            let layer = QuantLinear::with_kernel(&w, Some(&b), k, n, kernel).unwrap();
+            for pool in &pools {
+                let mut s = vec![0.0f32; m * n];
+                layer.forward(&x, m, &mut s, pool, Epilogue::Store);
+                assert_eq!(s, store, "{kernel} Store, threads {}", pool.threads());
+                let mut g = vec![0.0f32; m * n];
+                layer.forward(&x, m, &mut g, pool, Epilogue::Gelu);
+                let want_g: Vec<f32> = store.iter().map(|&v| gelu_tanh(v)).collect();
+                assert_eq!(g, want_g, "{kernel} Gelu");
+                let mut r = resid.clone();
+                layer.forward(&x, m, &mut r, pool, Epilogue::AddTo);
+                let want_r: Vec<f32> = resid.iter().zip(&store).map(|(&h, &v)| h + v).collect();
+                assert_eq!(r, want_r, "{kernel} AddTo");
+            }
+        }
+    }
+}
+
+/// Against the f32 product: per-row and per-column symmetric int8 has a
+/// rounding error of at most half a step on each operand, uniformly
+/// spread, i.e. an rms of `step / sqrt(12)`. For Gaussian rows of a few
+/// thousand values the largest magnitude is ~3.5-4.5 sd, so the step is
+/// ~4.5 sd / 127 and each operand's relative rms error ~1%; the product's
+/// relative rms error is then ~sqrt(2) x 1% = 1.4%. The test holds it to
+/// 2.5%, and to 0.5% where the inputs lie on the int8 grids already
+/// (the remaining error is the f32 finish only).
+#[test]
+fn layer_is_close_to_f32() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let pool = Pool::new(2).unwrap();
+    for &(m, k, n) in &[(16usize, 1280usize, 256usize), (8, 5120, 128)] {
+        let w = gaussian(&mut rng, k * n, 0.02);
+        let x = gaussian(&mut rng, m * k, 1.0);
+        let layer = QuantLinear::new(&w, None, k, n);
+        let mut got = vec![0.0f32; m * n];
+        layer.forward(&x, m, &mut got, &pool, Epilogue::Store);
+        let (mut num, mut den) = (0f64, 0f64);
+        for i in 0..m {
+            for j in 0..n {
+                let want: f64 = (0..k)
+                    .map(|p| f64::from(x[i * k + p]) * f64::from(w[p * n + j]))
+                    .sum();
+                num += (f64::from(got[i * n + j]) - want).powi(2);
+                den += want * want;
+            }
+        }
+        let rel = (num / den).sqrt();
+        assert!(rel < 0.025, "k={k}: relative rms error {rel}");
+        assert!(rel > 1e-4, "k={k}: error {rel} is too small to be int8");
+    }
+    // Inputs on the grids: x = qa / 127, w = qw / 127 with max |q| = 127
+    // in every row and column, so quantization is the identity.
+    let (m, k, n) = (6, 256, 32);
+    let qa: Vec<i32> = (0..m * k).map(|i| if i % k == 0 { 127 } else { rng.random_range(-127..=127) }).collect();
+    let qw: Vec<i32> = (0..k * n).map(|i| if i / n == 0 { -127 } else { rng.random_range(-127..=127) }).collect();
+    let x: Vec<f32> = qa.iter().map(|&v| v as f32 / 127.0).collect();
+    let w: Vec<f32> = qw.iter().map(|&v| v as f32 / 127.0).collect();
+    let layer = QuantLinear::new(&w, None, k, n);
+    let mut got = vec![0.0f32; m * n];
+    layer.forward(&x, m, &mut got, &pool, Epilogue::Store);
+    for i in 0..m {
+        for j in 0..n {
+            let want: f64 = (0..k).map(|p| f64::from(x[i * k + p]) * f64::from(w[p * n + j])).sum();
+            let scale: f64 = (0..k).map(|p| f64::from(x[i * k + p] * w[p * n + j]).abs()).sum();
+            assert!(
+                (f64::from(got[i * n + j]) - want).abs() <= 1e-6 * scale,
+                "on-grid ({i}, {j}): {} vs {want}",
+                got[i * n + j]
+            );
+        }
+    }
+}
+
+#[test]
+fn zero_rows_and_columns_give_the_bias() {
+    let pool = Pool::new(2).unwrap();
+    let (m, k, n) = (5, 70, 20);
+    let mut w = vec![0.5f32; k * n];
+    for p in 0..k {
+        w[p * n + 3] = 0.0; // column 3 all zero: scale 0
+    }
+    let b: Vec<f32> = (0..n).map(|j| j as f32 - 2.5).collect();
+    let mut x = vec![1.0f32; m * k];
+    x[2 * k..3 * k].fill(0.0); // row 2 all zero: scale 0
+    for kernel in available() {
+        let layer = QuantLinear::with_kernel(&w, Some(&b), k, n, kernel).unwrap();
+        let mut out = vec![f32::NAN; m * n];
+        layer.forward(&x, m, &mut out, &pool, Epilogue::Store);
+        for i in 0..m {
+            for j in 0..n {
+                let want = if i == 2 || j == 3 { b[j] } else { 0.5 * k as f32 + b[j] };
+                assert!((out[i * n + j] - want).abs() <= 1e-4 * want.abs(), "{kernel} ({i}, {j})");
+            }
+        }
+        // No rows: nothing written, no panic.
+        layer.forward(&[], 0, &mut [], &pool, Epilogue::Store);
+    }
+}
+
+#[test]
+fn quantize_row_follows_its_definition() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    for len in [1usize, 7, 31, 32, 33, 100, 1280] {
+        let x = gaussian(&mut rng, len, 2.0);
+        let mut q = vec![0i8; len];
+        let s = quantize_row(&x, &mut q);
+        let max = x.iter().fold(0f32, |m, v| m.max(v.abs()));
+        assert_eq!(s, max / 127.0);
+        for (&v, &qv) in x.iter().zip(&q) {
+            assert_eq!(qv, (v * (127.0 / max)).round_ties_even() as i8, "{v}");
+            assert!((v - f32::from(qv) * s).abs() <= 0.5001 * s);
+        }
+        assert!(q.iter().any(|&v| v.abs() == 127));
+    }
+}
+
+#[test]
+fn unsupported_kernels_are_refused_with_a_reason() {
+    for kernel in Int8Kernel::ALL {
+        if let Err(reason) = kernel.supported() {
+            let e = QuantLinear::with_kernel(&[1.0], None, 1, 1, kernel).unwrap_err();
+            let text = e.to_string();
+            assert!(text.contains(kernel.name()) && text.contains(reason), "{text}");
+        }
+    }
+    assert_eq!(Int8Kernel::Portable.supported(), Ok(()));
+    assert!(Int8Kernel::best().supported().is_ok());
+}

@@ -185,7 +185,10 @@ fn accuracy(pool: &Pool) {
         let w = rng.gaussian(k * n, 0.02);
         let mut cases: Vec<(&str, Vec<f32>)> = vec![
             ("LayerNorm rows", layernorm_rows(&mut rng, m, k, 0)),
-            ("LayerNorm rows, 4 outlier channels x20", layernorm_rows(&mut rng, m, k, 4)),
+            (
+                "LayerNorm rows, 4 outlier channels x20",
+                layernorm_rows(&mut rng, m, k, 4),
+            ),
         ];
         if k == 5120 {
             let mut g = layernorm_rows(&mut rng, m, k, 0);
@@ -234,7 +237,11 @@ fn main() {
     let ms: Vec<usize> = arg("--m")
         .unwrap_or_else(|| "154,4928".into())
         .split(',')
-        .map(|s| s.trim().parse().expect("--m takes comma-separated row counts"))
+        .map(|s| {
+            s.trim()
+                .parse()
+                .expect("--m takes comma-separated row counts")
+        })
         .collect();
     let fixed: Option<usize> = arg("--reps").map(|s| s.parse().expect("--reps takes a number"));
     let reps = move |m: usize| fixed.unwrap_or(if m > 1000 { 3 } else { 7 });

@@ -26,7 +26,10 @@ fn available() -> Vec<Int8Kernel> {
             Err(reason) => skip(k, reason),
         }
     }
-    assert!(v.contains(&Int8Kernel::Portable), "the portable kernel must always run");
+    assert!(
+        v.contains(&Int8Kernel::Portable),
+        "the portable kernel must always run"
+    );
     v
 }
 
@@ -114,8 +117,20 @@ fn extreme_operands_do_not_saturate() {
                     match j % 4 {
                         0 => 1.0,
                         1 => -1.0,
-                        2 => if p % 2 == 0 { 1.0 } else { -1.0 },
-                        _ => if (p / 2) % 2 == 0 { -1.0 } else { 1.0 },
+                        2 => {
+                            if p % 2 == 0 {
+                                1.0
+                            } else {
+                                -1.0
+                            }
+                        }
+                        _ => {
+                            if (p / 2) % 2 == 0 {
+                                -1.0
+                            } else {
+                                1.0
+                            }
+                        }
                     }
                 })
                 .collect();
@@ -162,7 +177,8 @@ fn dequantized_epilogue_matches_f64() {
             for j in 0..n {
                 let exact = f64::from(acc[i * n + j]) * f64::from(rs[i]) * f64::from(cs[j]);
                 let want = exact + f64::from(b[j]);
-                let bound = 3.0 * f64::from(f32::EPSILON / 2.0) * (exact.abs() + want.abs()) + 1e-30;
+                let bound =
+                    3.0 * f64::from(f32::EPSILON / 2.0) * (exact.abs() + want.abs()) + 1e-30;
                 let got = f64::from(store[i * n + j]);
                 assert!(
                     (got - want).abs() <= bound,
@@ -225,8 +241,24 @@ fn layer_is_close_to_f32() {
     // Inputs on the grids: x = qa / 127, w = qw / 127 with max |q| = 127
     // in every row and column, so quantization is the identity.
     let (m, k, n) = (6, 256, 32);
-    let qa: Vec<i32> = (0..m * k).map(|i| if i % k == 0 { 127 } else { rng.random_range(-127..=127) }).collect();
-    let qw: Vec<i32> = (0..k * n).map(|i| if i / n == 0 { -127 } else { rng.random_range(-127..=127) }).collect();
+    let qa: Vec<i32> = (0..m * k)
+        .map(|i| {
+            if i % k == 0 {
+                127
+            } else {
+                rng.random_range(-127..=127)
+            }
+        })
+        .collect();
+    let qw: Vec<i32> = (0..k * n)
+        .map(|i| {
+            if i / n == 0 {
+                -127
+            } else {
+                rng.random_range(-127..=127)
+            }
+        })
+        .collect();
     let x: Vec<f32> = qa.iter().map(|&v| v as f32 / 127.0).collect();
     let w: Vec<f32> = qw.iter().map(|&v| v as f32 / 127.0).collect();
     let layer = QuantLinear::new(&w, None, k, n);
@@ -234,8 +266,12 @@ fn layer_is_close_to_f32() {
     layer.forward(&x, m, &mut got, &pool, Epilogue::Store);
     for i in 0..m {
         for j in 0..n {
-            let want: f64 = (0..k).map(|p| f64::from(x[i * k + p]) * f64::from(w[p * n + j])).sum();
-            let scale: f64 = (0..k).map(|p| f64::from(x[i * k + p] * w[p * n + j]).abs()).sum();
+            let want: f64 = (0..k)
+                .map(|p| f64::from(x[i * k + p]) * f64::from(w[p * n + j]))
+                .sum();
+            let scale: f64 = (0..k)
+                .map(|p| f64::from(x[i * k + p] * w[p * n + j]).abs())
+                .sum();
             assert!(
                 (f64::from(got[i * n + j]) - want).abs() <= 1e-6 * scale,
                 "on-grid ({i}, {j}): {} vs {want}",
@@ -262,8 +298,15 @@ fn zero_rows_and_columns_give_the_bias() {
         layer.forward(&x, m, &mut out, &pool, Epilogue::Store);
         for i in 0..m {
             for j in 0..n {
-                let want = if i == 2 || j == 3 { b[j] } else { 0.5 * k as f32 + b[j] };
-                assert!((out[i * n + j] - want).abs() <= 1e-4 * want.abs(), "{kernel} ({i}, {j})");
+                let want = if i == 2 || j == 3 {
+                    b[j]
+                } else {
+                    0.5 * k as f32 + b[j]
+                };
+                assert!(
+                    (out[i * n + j] - want).abs() <= 1e-4 * want.abs(),
+                    "{kernel} ({i}, {j})"
+                );
             }
         }
         // No rows: nothing written, no panic.
@@ -294,7 +337,10 @@ fn unsupported_kernels_are_refused_with_a_reason() {
         if let Err(reason) = kernel.supported() {
             let e = QuantLinear::with_kernel(&[1.0], None, 1, 1, kernel).unwrap_err();
             let text = e.to_string();
-            assert!(text.contains(kernel.name()) && text.contains(reason), "{text}");
+            assert!(
+                text.contains(kernel.name()) && text.contains(reason),
+                "{text}"
+            );
         }
     }
     assert_eq!(Int8Kernel::Portable.supported(), Ok(()));

@@ -29,7 +29,14 @@ pub(super) const UKR: super::Ukr = ukr_entry;
 pub(super) const UKR: super::Ukr = super::portable::ukr;
 
 #[cfg(target_arch = "x86_64")]
-unsafe fn ukr_entry(kq: usize, a: *const u8, a2: *const u8, b: *const i8, c: *mut i32, first: bool) {
+unsafe fn ukr_entry(
+    kq: usize,
+    a: *const u8,
+    a2: *const u8,
+    b: *const i8,
+    c: *mut i32,
+    first: bool,
+) {
     ukr(kq, a, a2, b, c, first)
 }
 
@@ -68,7 +75,10 @@ unsafe fn ukr(kq: usize, a: *const u8, a2: *const u8, b: *const i8, c: *mut i32,
             _mm256_storeu_si256(d.add(1), acc1[r]);
         } else {
             _mm256_storeu_si256(d, _mm256_add_epi32(acc0[r], _mm256_loadu_si256(d)));
-            _mm256_storeu_si256(d.add(1), _mm256_add_epi32(acc1[r], _mm256_loadu_si256(d.add(1))));
+            _mm256_storeu_si256(
+                d.add(1),
+                _mm256_add_epi32(acc1[r], _mm256_loadu_si256(d.add(1))),
+            );
         }
     }
 }

@@ -15,7 +15,14 @@ pub(super) const UKR: super::Ukr = ukr_entry;
 pub(super) const UKR: super::Ukr = super::portable::ukr;
 
 #[cfg(target_arch = "x86_64")]
-unsafe fn ukr_entry(kq: usize, a: *const u8, a2: *const u8, b: *const i8, c: *mut i32, first: bool) {
+unsafe fn ukr_entry(
+    kq: usize,
+    a: *const u8,
+    a2: *const u8,
+    b: *const i8,
+    c: *mut i32,
+    first: bool,
+) {
     ukr(kq, a, a2, b, c, first)
 }
 
@@ -36,7 +43,8 @@ unsafe fn ukr(kq: usize, _a: *const u8, a2: *const u8, b: *const i8, c: *mut i32
         for set in 0..4 {
             let w = _mm512_load_si512(b.add(set * 64) as *const __m512i);
             for (r, acc) in acc.iter_mut().enumerate() {
-                let u = _mm512_set1_epi32((a2.add(set * 16 + r * 4) as *const i32).read_unaligned());
+                let u =
+                    _mm512_set1_epi32((a2.add(set * 16 + r * 4) as *const i32).read_unaligned());
                 acc[set] = _mm512_dpbusd_epi32(acc[set], u, w);
             }
         }
@@ -45,7 +53,10 @@ unsafe fn ukr(kq: usize, _a: *const u8, a2: *const u8, b: *const i8, c: *mut i32
     }
     for (r, acc) in acc.iter().enumerate() {
         let d = c.add(r * super::UNIT_COLS) as *mut __m512i;
-        let mut s = _mm512_add_epi32(_mm512_add_epi32(acc[0], acc[1]), _mm512_add_epi32(acc[2], acc[3]));
+        let mut s = _mm512_add_epi32(
+            _mm512_add_epi32(acc[0], acc[1]),
+            _mm512_add_epi32(acc[2], acc[3]),
+        );
         if !first {
             s = _mm512_add_epi32(s, _mm512_loadu_si512(d));
         }

@@ -17,7 +17,14 @@ pub(super) const UKR: super::Ukr = ukr_entry;
 pub(super) const UKR: super::Ukr = super::portable::ukr;
 
 #[cfg(target_arch = "x86_64")]
-unsafe fn ukr_entry(kq: usize, a: *const u8, a2: *const u8, b: *const i8, c: *mut i32, first: bool) {
+unsafe fn ukr_entry(
+    kq: usize,
+    a: *const u8,
+    a2: *const u8,
+    b: *const i8,
+    c: *mut i32,
+    first: bool,
+) {
     ukr(kq, a, a2, b, c, first)
 }
 

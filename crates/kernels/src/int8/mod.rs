@@ -177,10 +177,9 @@ mod isa {
             Int8Kernel::AvxVnni => (f.avx2_fma && std::is_x86_feature_detected!("avxvnni"))
                 .then_some(())
                 .ok_or("the CPU does not report AVX-VNNI"),
-            Int8Kernel::Avx512Vnni => (f.avx512f
-                && std::is_x86_feature_detected!("avx512vnni"))
-            .then_some(())
-            .ok_or("the CPU (or the OS) does not provide AVX-512F with AVX512-VNNI"),
+            Int8Kernel::Avx512Vnni => (f.avx512f && std::is_x86_feature_detected!("avx512vnni"))
+                .then_some(())
+                .ok_or("the CPU (or the OS) does not provide AVX-512F with AVX512-VNNI"),
             Int8Kernel::Amx => {
                 // CPUID leaf 7 subleaf 0, EDX bit 25: AMX-INT8 (std's
                 // `is_x86_feature_detected!("amx-int8")` is not stable).
@@ -302,7 +301,11 @@ fn row_scale(max: f32) -> (f32, f32) {
 /// # Panics
 /// If `w.len() != k * n`.
 pub fn quantize_weights(w: &[f32], k: usize, n: usize) -> (Vec<i8>, Vec<f32>) {
-    assert_eq!(w.len(), k * n, "quantize_weights: expected k*n = {k}*{n} values");
+    assert_eq!(
+        w.len(),
+        k * n,
+        "quantize_weights: expected k*n = {k}*{n} values"
+    );
     let mut max = vec![0.0f32; n];
     for row in w.chunks_exact(n) {
         for (m, v) in max.iter_mut().zip(row) {
@@ -414,7 +417,12 @@ impl QuantLinear {
             w.len()
         );
         if let Some(b) = b {
-            assert_eq!(b.len(), n, "QuantLinear bias: expected n = {n} values, got {}", b.len());
+            assert_eq!(
+                b.len(),
+                n,
+                "QuantLinear bias: expected n = {n} values, got {}",
+                b.len()
+            );
         }
         let (q, col_scales) = quantize_weights(w, k, n);
         let kp = k.next_multiple_of(KPAD);
@@ -555,7 +563,11 @@ impl QuantLinear {
         let partials = SendPtr::new(scratch.c.ensure(pool.threads() * slot * 4) as *mut i32);
         let slots = AtomicUsize::new(0);
         let (out_f32, out_i32, epi) = match output {
-            Output::F32(o, e) => (SendPtr::new(o.as_mut_ptr()), SendPtr::new(std::ptr::null_mut()), e),
+            Output::F32(o, e) => (
+                SendPtr::new(o.as_mut_ptr()),
+                SendPtr::new(std::ptr::null_mut()),
+                e,
+            ),
             Output::I32(o) => (
                 SendPtr::new(std::ptr::null_mut()),
                 SendPtr::new(o.as_mut_ptr()),
@@ -579,8 +591,10 @@ impl QuantLinear {
                 // are written by this thread alone; the input holds m*k
                 // values (checked by the callers).
                 unsafe {
-                    let dst =
-                        std::slice::from_raw_parts_mut(apack.get().add(blk * block_bytes), block_bytes);
+                    let dst = std::slice::from_raw_parts_mut(
+                        apack.get().add(blk * block_bytes),
+                        block_bytes,
+                    );
                     for r in 0..rows_per_block {
                         let row = blk * rows_per_block + r;
                         let q: &[i8] = if row >= m {
@@ -603,7 +617,11 @@ impl QuantLinear {
             }
             wait_until(|| packed.load(Ordering::Acquire) == blocks);
             // SAFETY: one slot per joining thread (each joins at most once).
-            let c = unsafe { partials.get().add(slots.fetch_add(1, Ordering::Relaxed) * slot) };
+            let c = unsafe {
+                partials
+                    .get()
+                    .add(slots.fetch_add(1, Ordering::Relaxed) * slot)
+            };
             let mut started = false;
             loop {
                 let u = next_unit.fetch_add(1, Ordering::Relaxed);
@@ -765,7 +783,8 @@ impl QuantLinear {
 /// bytes for the first group, `a2` at its second copy ([`Second`]), `b`
 /// at the panel's weights for the first group; `c` (row stride 64 i32)
 /// receives the sums, added to what it holds unless `first`.
-type Ukr = unsafe fn(kq: usize, a: *const u8, a2: *const u8, b: *const i8, c: *mut i32, first: bool);
+type Ukr =
+    unsafe fn(kq: usize, a: *const u8, a2: *const u8, b: *const i8, c: *mut i32, first: bool);
 
 /// Writes quantized row `q` as row `r` of a packed block `dst`.
 fn pack_row(layout: ALayout, q: &[i8], kp: usize, r: usize, dst: &mut [u8]) {
@@ -812,7 +831,9 @@ mod tests {
 
     #[test]
     fn quantize_row_avx2_matches_scalar() {
-        let mut x: Vec<f32> = (0..1031).map(|i| ((i * 7919) % 2003) as f32 / 97.0 - 10.0).collect();
+        let mut x: Vec<f32> = (0..1031)
+            .map(|i| ((i * 7919) % 2003) as f32 / 97.0 - 10.0)
+            .collect();
         // Exact ties of x * 127 / max.
         x.extend([12.7, -12.7, 0.05, -0.05, 0.0, -0.0, 1e-30]);
         let mut a = vec![0i8; x.len()];
@@ -824,7 +845,10 @@ mod tests {
         for len in 0..40 {
             let y = &x[..len];
             let (mut a, mut b) = (vec![0i8; len], vec![0i8; len]);
-            assert_eq!(quantize_row(y, &mut a).to_bits(), quantize_row_scalar(y, &mut b).to_bits());
+            assert_eq!(
+                quantize_row(y, &mut a).to_bits(),
+                quantize_row_scalar(y, &mut b).to_bits()
+            );
             assert_eq!(a, b, "len {len}");
         }
     }

@@ -18,7 +18,14 @@ pub(super) const UKR: super::Ukr = ukr_entry;
 pub(super) const UKR: super::Ukr = super::portable::ukr;
 
 #[cfg(target_arch = "aarch64")]
-unsafe fn ukr_entry(kq: usize, a: *const u8, a2: *const u8, b: *const i8, c: *mut i32, first: bool) {
+unsafe fn ukr_entry(
+    kq: usize,
+    a: *const u8,
+    a2: *const u8,
+    b: *const i8,
+    c: *mut i32,
+    first: bool,
+) {
     ukr(kq, a, a2, b, c, first)
 }
 
@@ -49,7 +56,12 @@ unsafe fn ukr(kq: usize, a: *const u8, _a2: *const u8, b: *const i8, c: *mut i32
     let (mut a, mut b) = (a as *const i8, b);
     for _ in 0..kq {
         let av = vld1q_s8(a);
-        let w = [vld1q_s8(b), vld1q_s8(b.add(16)), vld1q_s8(b.add(32)), vld1q_s8(b.add(48))];
+        let w = [
+            vld1q_s8(b),
+            vld1q_s8(b.add(16)),
+            vld1q_s8(b.add(32)),
+            vld1q_s8(b.add(48)),
+        ];
         for (j, &wj) in w.iter().enumerate() {
             sdot_lane!(acc[0][j], wj, av, 0);
             sdot_lane!(acc[1][j], wj, av, 1);

@@ -45,10 +45,10 @@ unsafe fn ukr(kq: usize, _a: *const u8, a2: *const u8, b: *const i8, c: *mut i32
         for (h, set) in [0usize, 2].into_iter().enumerate() {
             let w0 = _mm256_load_si256(b.add(h * 64) as *const __m256i);
             let w1 = _mm256_load_si256(b.add(h * 64 + 32) as *const __m256i);
-            for r in 0..4 {
+            for (r, accr) in acc.iter_mut().enumerate() {
                 let u = _mm256_set1_epi32((a2.add(h * 16 + r * 4) as *const i32).read_unaligned());
-                acc[r][set] = _mm256_dpbusd_avx_epi32(acc[r][set], u, w0);
-                acc[r][set + 1] = _mm256_dpbusd_avx_epi32(acc[r][set + 1], u, w1);
+                accr[set] = _mm256_dpbusd_avx_epi32(accr[set], u, w0);
+                accr[set + 1] = _mm256_dpbusd_avx_epi32(accr[set + 1], u, w1);
             }
         }
         a2 = a2.add(32);

@@ -439,8 +439,8 @@ impl QuantLinear {
         let shift = kernel.layout() == ALayout::Blocks(Second::Shifted);
         let mut correction = vec![0i32; ncols];
         if shift {
-            for j in 0..n {
-                correction[j] = 128 * (0..k).map(|p| i32::from(q[p * n + j])).sum::<i32>();
+            for (j, c) in correction[..n].iter_mut().enumerate() {
+                *c = 128 * (0..k).map(|p| i32::from(q[p * n + j])).sum::<i32>();
             }
         }
         let mut scales = vec![0.0f32; ncols];

@@ -31,7 +31,8 @@
 //! let pool = Pool::new(2)?;
 //! let mut out = [0.0f32; 2];
 //! layer.forward(&[1.0, 2.0, 3.0, 4.0], 1, &mut out, &pool, Epilogue::Store);
-//! // Inputs and weights here are exact on the int8 grids up to rounding.
+//! // The weights lie on the int8 grid; x = [1, 2, 3, 4] rounds to
+//! // [32, 64, 95, 127] x 4/127, so out[0] = 10.516, out[1] = -4.
 //! assert!((out[0] - 10.5).abs() < 0.05 && (out[1] + 4.0).abs() < 0.05);
 //! # Ok::<(), mgdt_kernels::KernelError>(())
 //! ```

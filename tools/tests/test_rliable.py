@@ -14,7 +14,8 @@ rliable 1.2.0 on the same arrays:
   ends differ by sampling noise only. The standard error of a bootstrap
   p-quantile from B replicates is sqrt(p (1 - p) / B) / f(q_p), with f the
   density of the bootstrap distribution at the quantile; 1 / f is estimated
-  from rliable's own replicates (the sparsity (q_{p+d} - q_{p-d}) / 2d).
+  from a separate sample of rliable's replicates (the sparsity
+  (q_{p+d} - q_{p-d}) / 2d).
   The tolerance is 4.5 standard errors of the difference of the two
   estimates, sqrt(se_rust^2 + se_rliable^2), plus the statistic's
   granularity where its bootstrap distribution is discrete (probability of
@@ -49,8 +50,10 @@ RUST_REPS = 4000
 # rliable's bootstrap is slow in Python (the probability of improvement runs
 # scipy's Mann-Whitney per game per replicate): fewer replicates there, which
 # the tolerance accounts for
-RLIABLE_REPS = 10000
-RLIABLE_REPS_POI = 4000
+RLIABLE_REPS = 4000
+RLIABLE_REPS_POI = 2000
+# replicates from which the density at the quantile (the sparsity) is estimated
+SPARSITY_REPS = 1000
 SIGMAS = 4.5
 
 
@@ -148,21 +151,22 @@ AGGREGATES = {
 }
 
 
-def tolerance(replicates: np.ndarray, q: float, granularity: float = 0.0) -> float:
+def tolerance(replicates: np.ndarray, q: float, reps: int, granularity: float = 0.0) -> float:
     """4.5 standard errors of the difference of two bootstrap q-quantile
-    estimates (Rust: RUST_REPS replicates, rliable: as many as `replicates`
-    holds), the sparsity 1 / f(q) estimated from rliable's replicates."""
+    estimates (Rust: RUST_REPS replicates, rliable: `reps`), the sparsity
+    1 / f(q) estimated from a separate sample of rliable's replicates."""
     d = 0.02
     lo, hi = np.percentile(replicates, [100 * max(q - d, 0), 100 * min(q + d, 1)])
     sparsity = (hi - lo) / (min(q + d, 1) - max(q - d, 0))
     se = lambda b: np.sqrt(q * (1 - q) / b) * sparsity  # noqa: E731
-    return SIGMAS * np.hypot(se(RUST_REPS), se(len(replicates))) + granularity
+    return SIGMAS * np.hypot(se(RUST_REPS), se(reps)) + granularity
 
 
-def check_interval(name: str, got: dict, point: float, lo: float, hi: float, reps: np.ndarray, gran: float = 0.0):
+def check_interval(name: str, got: dict, point: float, lo: float, hi: float, sample: np.ndarray, reps: int,
+                   gran: float = 0.0):
     assert abs(got["point"] - point) <= 1e-12, (name, got["point"], point)
     for key, want, q in (("low", lo, 0.025), ("high", hi, 0.975)):
-        tol = tolerance(reps, q, gran)
+        tol = tolerance(sample, q, reps, gran)
         assert abs(got[key] - want) <= tol, f"{name} {key}: rust {got[key]}, rliable {want}, tolerance {tol}"
 
 
@@ -177,8 +181,9 @@ def test_aggregates_match_rliable(report):
             np.random.seed(11)
             points, cis = rly.get_interval_estimates({s: hns[s]}, func, reps=RLIABLE_REPS)
             np.random.seed(12)
-            reps = rly.StratifiedBootstrap(hns[s]).apply(func, RLIABLE_REPS)[:, 0]
-            check_interval(f"{s} {key}", agg[s][key], points[s][0], cis[s][0][0], cis[s][1][0], reps)
+            sample = rly.StratifiedBootstrap(hns[s]).apply(func, SPARSITY_REPS)[:, 0]
+            check_interval(f"{s} {key}", agg[s][key], points[s][0], cis[s][0][0], cis[s][1][0], sample,
+                           RLIABLE_REPS)
 
 
 def test_probability_of_improvement_matches_rliable(report):
@@ -191,10 +196,11 @@ def test_probability_of_improvement_matches_rliable(report):
         np.random.seed(21)
         points, cis = rly.get_interval_estimates({s: [hns[s], hns["mgdt"]]}, func, reps=RLIABLE_REPS_POI)
         np.random.seed(22)
-        reps = rly.StratifiedIndependentBootstrap(hns[s], hns["mgdt"]).apply(func, RLIABLE_REPS_POI)[:, 0]
+        sample = rly.StratifiedIndependentBootstrap(hns[s], hns["mgdt"]).apply(func, SPARSITY_REPS)[:, 0]
         # U / (n m) per game in steps of 1 / (2 n m) (ties count 1/2), averaged over the games
         gran = 1.0 / (2 * EPISODES * EPISODES * len(GAMES))
-        check_interval(f"P({s} > mgdt)", poi[s], points[s][0], cis[s][0][0], cis[s][1][0], reps, gran)
+        check_interval(f"P({s} > mgdt)", poi[s], points[s][0], cis[s][0][0], cis[s][1][0], sample,
+                       RLIABLE_REPS_POI, gran)
 
 
 def test_performance_profile_matches_rliable(report):
@@ -211,13 +217,13 @@ def test_performance_profile_matches_rliable(report):
         # intervals at every 10th tau (rliable's profile is slow per replicate)
         some = taus[::10]
         np.random.seed(31)
-        _, cis = rly.create_performance_profile({s: hns[s]}, some, reps=RLIABLE_REPS)
+        _, cis = rly.create_performance_profile({s: hns[s]}, some, reps=RLIABLE_REPS_POI)
         np.random.seed(32)
-        reps = rly.StratifiedBootstrap(hns[s]).apply(lambda x: rly.score_distributions(x, some), RLIABLE_REPS)
+        sample = rly.StratifiedBootstrap(hns[s]).apply(lambda x: rly.score_distributions(x, some), SPARSITY_REPS)
         gran = 1.0 / (EPISODES * len(GAMES))  # a fraction of 60 episodes
         for k, i in enumerate(range(0, len(taus), 10)):
             for key, want_end, q in (("low", cis[s][0][k], 0.025), ("high", cis[s][1][k], 0.975)):
-                tol = tolerance(reps[:, k], q, gran)
+                tol = tolerance(sample[:, k], q, RLIABLE_REPS_POI, gran)
                 got_end = float(mine[i][key]) if mine[i][key] else 0.0
                 assert abs(got_end - want_end) <= tol, f"{s} tau {taus[i]} {key}: {got_end} vs {want_end} (tol {tol})"
 

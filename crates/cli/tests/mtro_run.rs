@@ -328,7 +328,10 @@ fn two_games_two_strategies_writes_everything() {
         let svg = std::fs::read_to_string(out.join(format!("plots/{f}.svg"))).unwrap();
         assert!(svg.starts_with("<svg"), "{f}");
         let csv = std::fs::read_to_string(out.join(format!("plots/{f}.csv"))).unwrap();
-        assert!(csv.starts_with("panel,series,x,label,y,low,high\n") && csv.lines().count() > 1, "{f}");
+        assert!(
+            csv.starts_with("panel,series,x,label,y,low,high\n") && csv.lines().count() > 1,
+            "{f}"
+        );
     }
     // Figure 2 draws N(R) / N_total of the statistics next to each strategy's p_model
     let fig2 = std::fs::read_to_string(out.join("plots/figure2-model-vs-offline.csv")).unwrap();

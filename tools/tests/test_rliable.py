@@ -51,9 +51,11 @@ RUST_REPS = 4000
 # scipy's Mann-Whitney per game per replicate): fewer replicates there, which
 # the tolerance accounts for
 RLIABLE_REPS = 4000
-RLIABLE_REPS_POI = 2000
+RLIABLE_REPS_POI = 1000
+RLIABLE_REPS_PROFILE = 2000
 # replicates from which the density at the quantile (the sparsity) is estimated
 SPARSITY_REPS = 1000
+SPARSITY_REPS_POI = 500
 SIGMAS = 4.5
 
 
@@ -193,10 +195,14 @@ def test_probability_of_improvement_matches_rliable(report):
     func = lambda x, y: np.array([metrics.probability_of_improvement(x, y)])  # noqa: E731
     for s in ("naive", "mtro"):
         assert poi[s]["over"] == "mgdt" and poi[s]["games"] == len(GAMES)
+        want = metrics.probability_of_improvement(hns[s], hns["mgdt"])
+        assert abs(poi[s]["point"] - want) <= 1e-12, (s, poi[s]["point"], want)
+    # the interval for one strategy: rliable runs scipy's Mann-Whitney per game per replicate
+    for s in ("mtro",):
         np.random.seed(21)
         points, cis = rly.get_interval_estimates({s: [hns[s], hns["mgdt"]]}, func, reps=RLIABLE_REPS_POI)
         np.random.seed(22)
-        sample = rly.StratifiedIndependentBootstrap(hns[s], hns["mgdt"]).apply(func, SPARSITY_REPS)[:, 0]
+        sample = rly.StratifiedIndependentBootstrap(hns[s], hns["mgdt"]).apply(func, SPARSITY_REPS_POI)[:, 0]
         # U / (n m) per game in steps of 1 / (2 n m) (ties count 1/2), averaged over the games
         gran = 1.0 / (2 * EPISODES * EPISODES * len(GAMES))
         check_interval(f"P({s} > mgdt)", poi[s], points[s][0], cis[s][0][0], cis[s][1][0], sample,
@@ -217,13 +223,13 @@ def test_performance_profile_matches_rliable(report):
         # intervals at every 10th tau (rliable's profile is slow per replicate)
         some = taus[::10]
         np.random.seed(31)
-        _, cis = rly.create_performance_profile({s: hns[s]}, some, reps=RLIABLE_REPS_POI)
+        _, cis = rly.create_performance_profile({s: hns[s]}, some, reps=RLIABLE_REPS_PROFILE)
         np.random.seed(32)
         sample = rly.StratifiedBootstrap(hns[s]).apply(lambda x: rly.score_distributions(x, some), SPARSITY_REPS)
         gran = 1.0 / (EPISODES * len(GAMES))  # a fraction of 60 episodes
         for k, i in enumerate(range(0, len(taus), 10)):
             for key, want_end, q in (("low", cis[s][0][k], 0.025), ("high", cis[s][1][k], 0.975)):
-                tol = tolerance(sample[:, k], q, RLIABLE_REPS_POI, gran)
+                tol = tolerance(sample[:, k], q, RLIABLE_REPS_PROFILE, gran)
                 got_end = float(mine[i][key]) if mine[i][key] else 0.0
                 assert abs(got_end - want_end) <= tol, f"{s} tau {taus[i]} {key}: {got_end} vs {want_end} (tol {tol})"
 

@@ -294,6 +294,10 @@ pub struct Figure {
     pub panel_width: u32,
     /// Height of one panel in pixels (at least; panels of many bars grow).
     pub panel_height: u32,
+    /// Names that take the first colours, in this order (e.g. every
+    /// strategy of a run, so that a strategy has one colour in all figures);
+    /// other names follow in order of appearance.
+    pub color_order: Vec<String>,
 }
 
 const PALETTE: [RGBColor; 8] = [
@@ -427,6 +431,7 @@ impl Figure {
             columns: 0,
             panel_width: 480,
             panel_height: 360,
+            color_order: Vec::new(),
         }
     }
 
@@ -453,7 +458,7 @@ impl Figure {
     /// The names that get colours, in order of first appearance: series
     /// names, bar panels' colour keys, interval rows.
     fn color_names(&self) -> Vec<String> {
-        let mut names: Vec<String> = Vec::new();
+        let mut names: Vec<String> = self.color_order.clone();
         let mut add = |n: &str| {
             if !n.is_empty() && !names.iter().any(|x| x == n) {
                 names.push(n.to_string());
@@ -931,6 +936,7 @@ mod tests {
             columns: 0,
             panel_width: 300,
             panel_height: 200,
+            color_order: Vec::new(),
             panels: vec![Panel::lines(
                 "",
                 "",

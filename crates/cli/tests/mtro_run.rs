@@ -335,7 +335,7 @@ fn two_games_two_strategies_writes_everything() {
     }
     // Figure 2 draws N(R) / N_total of the statistics next to each strategy's p_model
     let fig2 = std::fs::read_to_string(out.join("plots/figure2-model-vs-offline.csv")).unwrap();
-    for series in ["N(R) / N_total (offline)", "p_model: mgdt", "p_model: mtro"] {
+    for series in ["N(R) / N_total (offline)", "mgdt", "mtro"] {
         assert!(fig2.contains(&format!("Breakout,{series},")), "{series}");
     }
 }

@@ -183,6 +183,9 @@ impl TargetTrace {
 }
 
 fn save(fig: &Figure, path: PathBuf, written: &mut Vec<PathBuf>) -> Result<()> {
+    let mut fig = fig.clone();
+    // one colour per strategy in every figure, in registry order
+    fig.color_order = mtro::STRATEGY_NAMES.iter().map(|s| s.to_string()).collect();
     let files = fig
         .save(&path)
         .with_context(|| format!("--plot: cannot write {}", path.display()))?;
@@ -218,21 +221,29 @@ fn paper_figures(targets: &[TargetTrace], l: usize) -> Vec<(String, Figure)> {
         for t in &mine {
             if t.p_model_first_l_steps > 0 {
                 s2.push(t.series(
-                    &format!("p_model: {}", t.strategy),
+                    &t.strategy,
                     &scaled(&t.p_model_first_l, t.p_model_first_l_steps),
                 ));
             }
             if t.p_target_step1_episodes > 0 {
                 s3.push(t.series(
-                    &format!("p_target: {}", t.strategy),
+                    &t.strategy,
                     &scaled(&t.p_target_step1, t.p_target_step1_episodes),
                 ));
             }
         }
-        fig2.panels
-            .push(Panel::lines(g, "return R", "probability", s2));
-        fig3.panels
-            .push(Panel::lines(g, "return R", "probability", s3));
+        fig2.panels.push(Panel::lines(
+            g,
+            "return R",
+            "mean p_model, steps 1..l (lines)",
+            s2,
+        ));
+        fig3.panels.push(Panel::lines(
+            g,
+            "return R",
+            "p_target at step 1 (lines)",
+            s3,
+        ));
     }
     vec![
         ("figure2-model-vs-offline.png".into(), fig2),

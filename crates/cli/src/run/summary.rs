@@ -1098,7 +1098,7 @@ mod tests {
         assert!(md.contains("| game | mgdt | mtro |"), "{md}");
         // Breakout's best mean is mtro's 30.5, in bold
         assert!(
-            md.contains("| Breakout | 16.10 ± 14.40 | **30.50 ± 0.00** |"),
+            md.contains("| Breakout | 16.10 ± 14.40 | **30.50 ± 0** |"),
             "{md}"
         );
         assert!(md.contains("published improved"), "{md}");

@@ -50,7 +50,7 @@ RUST_REPS = 4000
 # rliable's bootstrap is slow in Python (the probability of improvement runs
 # scipy's Mann-Whitney per game per replicate): fewer replicates there, which
 # the tolerance accounts for
-RLIABLE_REPS = 4000
+RLIABLE_REPS = 2000
 RLIABLE_REPS_POI = 1000
 RLIABLE_REPS_PROFILE = 2000
 # replicates from which the density at the quantile (the sparsity) is estimated

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use mtro::stats::testing::write_replay_run;
+use mtro_replay::testing::write_replay_run;
 use serde_json::Value;
 
 fn mtro_run(args: &[&str]) -> Output {

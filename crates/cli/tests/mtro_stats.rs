@@ -1,10 +1,10 @@
 //! End-to-end tests of the `mtro-stats` binary on replay logs written in the
-//! dataset's real format (`mtro::stats::testing`).
+//! dataset's real format (`mtro_replay::testing`).
 
 use std::path::Path;
 use std::process::{Command, Output};
 
-use mtro::stats::testing::write_replay_run;
+use mtro_replay::testing::write_replay_run;
 
 fn mtro_stats(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_mtro-stats"))
@@ -192,4 +192,42 @@ fn errors_name_the_file_or_flag() {
     );
     expect_user_error(&["frobnicate"], &["frobnicate"]);
     assert!(!Path::new(out).exists(), "no output after a failed build");
+}
+
+#[test]
+fn build_on_dopamine_logs_with_a_skipped_save_reports_the_gap() {
+    // Logs written by dopamine-rl's own buffer where the save of cycle 4 was
+    // stepped over (crates/replay/tests/data/make_dopamine_logs.py): the
+    // build succeeds, counts what the generator counted, and says what it dropped.
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../replay/tests/data/dopamine");
+    let want: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("expected.json")).unwrap())
+            .unwrap();
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("s.json");
+    let o = mtro_stats(&[
+        "build",
+        "--replay-dir",
+        data.join("skipped").to_str().unwrap(),
+        "--game",
+        "Synthetic",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let err = text(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("warning: 64 transitions before checkpoint 4 are in no checkpoint")
+            && err.contains("cycle [4]")
+            && err.contains("dropped 2 episodes"),
+        "{err}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(v["episodes"], want["skipped"]["episodes"]);
+    assert_eq!(v["n"], want["skipped"]["n"]);
+    let gaps = v["replay"]["gaps"].as_array().unwrap();
+    assert_eq!(gaps.len(), 1);
+    assert_eq!(gaps[0]["lost_cycles"], serde_json::json!([4]));
+    assert_eq!(v["replay"]["dropped_episodes"], 2);
 }

@@ -15,8 +15,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use mtro::stats::{build_from_replay_dir, BuildConfig, OfflineStats};
+use mtro::stats::OfflineStats;
 use mtro_cli::plot::{Figure, Panel, Series};
+use mtro_replay::{build_from_replay_dir, BuildConfig};
 
 #[derive(Parser)]
 #[command(
@@ -132,6 +133,18 @@ fn build(dir: &Path, game: &str, run: u32, out: &Path, fraction: f64) -> Result<
             dir.display()
         )
     })?;
+    for g in stats.replay.iter().flat_map(|r| &r.gaps) {
+        eprintln!(
+            "mtro-stats: warning: {} transitions before checkpoint {} are in no checkpoint \
+             (the logger skipped the save of cycle {:?}); dropped {} episodes cut by the gap \
+             ({} transitions); every other complete episode counts",
+            g.lost_transitions,
+            g.before_checkpoint,
+            g.lost_cycles,
+            g.dropped_episodes,
+            g.dropped_transitions
+        );
+    }
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).with_context(|| {
             format!(

@@ -2,7 +2,7 @@
 //! real replay logs (this crate's, and the CLI's end-to-end tests).
 //!
 //! These write the real format (gzip of a NumPy `.npy` v1 file, dopamine's
-//! file names); they are not mocks: [`super::build_from_replay_dir`] reads
+//! file names); they are not mocks: [`crate::build_from_replay_dir`] reads
 //! their output the way it reads the dataset.
 
 use std::fs::File;
@@ -12,7 +12,7 @@ use std::path::Path;
 use flate2::write::GzEncoder;
 use flate2::Compression;
 
-use super::checkpoint_file_names;
+use crate::checkpoint_file_names;
 
 /// The bytes of a `.npy` version 1.0 file: `descr` as NumPy spells it
 /// (`<f4`, `|u1`, `<i8`, ...), the shape (empty for 0-d), the raw
@@ -65,10 +65,10 @@ pub fn write_npy_gz(path: &Path, descr: &str, shape: &[usize], data: &[u8]) -> s
 /// ```
 /// let dir = tempfile::tempdir().unwrap();
 /// // capacity 4, checkpoint 0: slots 0..=2 hold one episode of return 2
-/// mtro::stats::testing::write_replay_checkpoint(
+/// mtro_replay::testing::write_replay_checkpoint(
 ///     dir.path(), 0, &[1.0, 0.0, 1.0, 0.0], &[0, 0, 1, 0], 3).unwrap();
-/// let cfg = mtro::stats::BuildConfig::new("Pong", 1);
-/// let s = mtro::stats::build_from_replay_dir(dir.path(), &cfg, &mut |_| {}).unwrap();
+/// let cfg = mtro_replay::BuildConfig::new("Pong", 1);
+/// let s = mtro_replay::build_from_replay_dir(dir.path(), &cfg, &mut |_| {}).unwrap();
 /// assert_eq!((s.episodes, s.n[22]), (1, 1));
 /// ```
 pub fn write_replay_checkpoint(

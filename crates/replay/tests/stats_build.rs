@@ -4,8 +4,9 @@
 
 use std::path::Path;
 
-use mtro::stats::testing::{write_gz, write_npy_gz, write_replay_checkpoint, write_replay_run};
-use mtro::stats::{build_from_replay_dir, BuildConfig, OfflineStats, StatsError};
+use mtro::stats::OfflineStats;
+use mtro_replay::testing::{write_gz, write_npy_gz, write_replay_checkpoint, write_replay_run};
+use mtro_replay::{build_from_replay_dir, BuildConfig, ReplayError};
 use sha2::{Digest, Sha256};
 
 fn cfg(fraction: f64) -> BuildConfig {
@@ -15,7 +16,7 @@ fn cfg(fraction: f64) -> BuildConfig {
     }
 }
 
-fn build(dir: &Path, fraction: f64) -> Result<OfflineStats, StatsError> {
+fn build(dir: &Path, fraction: f64) -> Result<OfflineStats, ReplayError> {
     build_from_replay_dir(dir, &cfg(fraction), &mut |_| {})
 }
 
@@ -116,7 +117,7 @@ fn missing_final_checkpoint_is_tolerated() {
     // without checkpoint 2 the run ends after checkpoint 1: A, B, C complete
     let d = tempfile::tempdir().unwrap();
     write_hand_run(d.path(), 3);
-    for f in mtro::stats::checkpoint_file_names(2) {
+    for f in mtro_replay::checkpoint_file_names(2) {
         std::fs::remove_file(d.path().join(f)).unwrap();
     }
     let s = build(d.path(), 0.1).unwrap();
@@ -126,7 +127,7 @@ fn missing_final_checkpoint_is_tolerated() {
     assert_eq!(s.replay.unwrap().trailing_incomplete_transitions, 0);
 }
 
-fn err_text(r: Result<OfflineStats, StatsError>) -> String {
+fn err_text(r: Result<OfflineStats, ReplayError>) -> String {
     r.expect_err("an error").to_string()
 }
 
@@ -297,11 +298,11 @@ fn malformed_files_are_rejected_naming_the_file() {
         (
             "$store$_reward_ckpt.0.gz",
             Box::new(|d: &Path| {
-                let mut b = mtro::stats::testing::npy_bytes("<f4", &[5], &[0; 20]);
+                let mut b = mtro_replay::testing::npy_bytes("<f4", &[5], &[0; 20]);
                 b[20] = b'?'; // corrupt the header text
                 write_gz(&d.join("$store$_reward_ckpt.0.gz"), &b).unwrap()
             }),
-            "bad .npy header",
+            "not a valid .npy array: could not parse",
         ),
         (
             "add_count_ckpt.1.gz",
@@ -426,7 +427,7 @@ fn json_round_trip_and_load_errors() {
 
 #[test]
 fn expert_count_rounding() {
-    use mtro::stats::expert_count;
+    use mtro_replay::expert_count;
     assert_eq!(expert_count(0.1, 30), 3);
     assert_eq!(expert_count(0.1, 31), 4);
     assert_eq!(expert_count(0.1, 1), 1);

@@ -134,8 +134,11 @@ fn saturate_u8(v: f32) -> u8 {
 /// OpenCV's area-averaging path). Fractional ratios (ALE's 160 x 210) follow
 /// OpenCV's float algorithm bit for bit: per output pixel a weighted sum of
 /// the covered source pixels, rows first, in f32, rounded to nearest even.
-/// Integer ratios (e.g. 168 x 168) take OpenCV's scalar "fast area" path: the
-/// integer sum times `1/area` in f32, rounded to nearest even.
+/// Integer ratios take OpenCV's "fast area" paths: exactly 2 x 2 (a 168 x 168
+/// frame) is `(a + b + c + d + 2) >> 2`, halves rounded up; any other
+/// integer ratio is the integer sum times `1/area` in f32, rounded to nearest
+/// even. Every integer-ratio path is compared with OpenCV 4.13 bit for bit
+/// (`tests/preprocess.rs`).
 pub fn resize_area(src: &[u8], width: usize, height: usize) -> Result<Vec<u8>> {
     let mut out = vec![0u8; MODEL_FRAME_LEN];
     resize_area_into(
@@ -187,7 +190,12 @@ pub fn resize_area_into(
                     let row = &src[y * width + dx * sx..y * width + (dx + 1) * sx];
                     sum += row.iter().map(|&v| v as i32).sum::<i32>();
                 }
-                out[dy * out_w + dx] = saturate_u8(sum as f32 * scale);
+                out[dy * out_w + dx] = if (sx, sy) == (2, 2) {
+                    // OpenCV's own 2 x 2 path: halves round up, not to even
+                    ((sum + 2) >> 2) as u8
+                } else {
+                    saturate_u8(sum as f32 * scale)
+                };
             }
         }
         return Ok(());

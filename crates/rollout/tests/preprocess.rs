@@ -39,8 +39,9 @@ fn area_resize_hand_computed_fractional() {
 }
 
 #[test]
-fn area_resize_integer_ratio_rounds_half_to_even() {
-    // 2 -> 1: the mean, ties to even (OpenCV's scalar cvRound).
+fn area_resize_integer_ratio_rounding() {
+    // 2 -> 1 (a 2 x 1 area): the mean, ties to even (OpenCV's cvRound of
+    // sum * 1/area).
     let mut out = [0u8; 1];
     for (src, want) in [
         ([1u8, 2u8], 2u8),
@@ -51,6 +52,53 @@ fn area_resize_integer_ratio_rounds_half_to_even() {
     ] {
         resize_area_into(&src, 2, 1, 1, 1, &mut out).unwrap();
         assert_eq!(out[0], want, "{src:?}");
+    }
+    // 2 x 2: OpenCV's own path, (a + b + c + d + 2) >> 2, halves up.
+    for (src, want) in [([1u8, 2, 3, 4], 3u8), ([0, 0, 1, 1], 1), ([1, 2, 2, 4], 2)] {
+        resize_area_into(&src, 2, 2, 1, 1, &mut out).unwrap();
+        assert_eq!(out[0], want, "{src:?}");
+    }
+}
+
+#[test]
+fn area_resize_integer_ratios_match_opencv_bit_for_bit() {
+    // Outputs of cv2.resize(noise, (out_w, out_h), interpolation=cv2.INTER_AREA)
+    // for every integer-ratio path (2 x 2, other ratios, 1 on one axis, the
+    // identity), written by tests/data/make_resize_fixture.py (INTEGER_CASES).
+    let cases = [
+        (168, 168, 84, 84),
+        (210, 160, 105, 80),
+        (2, 2, 1, 1),
+        (98, 134, 49, 67),
+        (168, 84, 84, 84),
+        (84, 168, 84, 84),
+        (252, 252, 84, 84),
+        (336, 336, 84, 84),
+        (210, 160, 70, 80),
+        (160, 210, 80, 70),
+        (336, 168, 84, 84),
+        (240, 160, 40, 40),
+        (588, 420, 84, 84),
+        (210, 160, 21, 16),
+        (210, 160, 42, 32),
+        (84, 84, 84, 84),
+        (97, 131, 97, 131),
+    ];
+    for (h, w, oh, ow) in cases {
+        let name = format!("int{h}x{w}to{oh}x{ow}.area.bin");
+        let path = format!("{}/tests/data/{name}", env!("CARGO_MANIFEST_DIR"));
+        let want = std::fs::read(&path).unwrap();
+        let src = lcg_frame(h, w, (h * 1000 + w) as u64);
+        let mut got = vec![0u8; oh * ow];
+        resize_area_into(&src, w, h, ow, oh, &mut got).unwrap();
+        let diff = got.iter().zip(&want).filter(|(a, b)| a != b).count();
+        assert_eq!(want.len(), oh * ow, "{name}");
+        assert_eq!(
+            diff,
+            0,
+            "{name}: {diff} of {} pixels differ from OpenCV",
+            oh * ow
+        );
     }
 }
 

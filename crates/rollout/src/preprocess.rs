@@ -240,7 +240,9 @@ pub fn resize_area_into(
 /// baseline JPEG at quality 95 with the accurate integer forward DCT
 /// (`JDCT_ISLOW`, libjpeg's default, which `encode_jpeg` keeps), decoded with
 /// the fast integer inverse DCT (`JDCT_IFAST`, the default TensorFlow's
-/// `decode_jpeg` picks when `dct_method` is empty).
+/// `decode_jpeg` picks when `dct_method` is empty). Its pixels are
+/// TensorFlow 2.21's bit for bit on 300 emulator frames, with libjpeg-turbo's
+/// AVX2, SSE2 and plain C code alike (`tests/jpeg_tensorflow.rs`).
 ///
 /// A codec holds two libjpeg-turbo handles; it is `Send` but not `Sync`.
 pub struct JpegCodec {

@@ -9,6 +9,10 @@
 # --aarch64: instead, build the workspace for 64-bit ARM and run its tests
 # under qemu-user (the portable kernels on a CPU without the x86 ones; needs
 # `tools/setup.sh --aarch64`; slow: everything runs emulated).
+# --jpeg-c-only: instead, build libjpeg-turbo without its SIMD code (a second
+# build of the rollout crate in target/jpeg-c-only) and run the JPEG test
+# against TensorFlow's pixels on it (the default run covers libjpeg-turbo's C
+# code paths through JSIMD_FORCENONE; this checks a build that has no other).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -33,7 +37,18 @@ case "${1:-}" in
         cargo test -p mtro-cli --lib --bins --target aarch64-unknown-linux-gnu
         cargo test -p mtro-cli --tests --no-run --target aarch64-unknown-linux-gnu
         exit 0 ;;
-    *) echo "test.sh: error: unknown option $1 (expected --aarch64 or nothing)" >&2; exit 2 ;;
+    --jpeg-c-only)
+        echo "== JPEG round trip vs TensorFlow, libjpeg-turbo built without SIMD"
+        export CMAKE_TOOLCHAIN_FILE="$PWD/tools/jpeg-c-only.cmake" CARGO_TARGET_DIR="$PWD/target/jpeg-c-only"
+        cargo test -p rollout --test jpeg_tensorflow
+        # the build must really lack the SIMD code (a SIMD build links jsimd_*_sse2)
+        bin=$(ls -t "$CARGO_TARGET_DIR"/debug/deps/jpeg_tensorflow-* | grep -v '\.d$' | head -1)
+        if nm "$bin" | grep -q 'jsimd_.*_sse2'; then
+            echo "test.sh: error: $bin still has libjpeg-turbo's SIMD code" >&2; exit 1
+        fi
+        echo "libjpeg-turbo without SIMD: the round trip matches TensorFlow's"
+        exit 0 ;;
+    *) echo "test.sh: error: unknown option $1 (expected --aarch64, --jpeg-c-only or nothing)" >&2; exit 2 ;;
 esac
 
 echo "== cargo test (workspace)"

@@ -4,7 +4,7 @@
 //!
 //! Run: `cargo run --example batched_agents [WEIGHTS.safetensors]`.
 
-use mtro_engine::{Agent, AgentSpec, Engine, Frame, Observation, StrategySpec};
+use mtro_engine::{Agent, AgentSpec, Engine, Frame, Observation, StrategyKind, StrategySpec};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let engine = match std::env::args().nth(1) {
@@ -14,7 +14,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let games = ["Breakout", "Pong", "MsPacman", "Qbert"];
     let mut agents: Vec<Agent> = (0..8)
         .map(|i| {
-            let spec = AgentSpec::new(games[i % games.len()], StrategySpec::named("mgdt"));
+            let spec = AgentSpec::new(games[i % games.len()], StrategySpec::builtin(StrategyKind::Mgdt));
             engine.agent(spec.with_seed(i as u64))
         })
         .collect::<Result<_, _>>()?;

@@ -6,7 +6,7 @@
 //! weights without an argument: the agent then plays at random, which is the point
 //! of a plumbing example, not of a benchmark).
 
-use mtro_engine::{AgentSpec, Engine, Frame, Observation, StrategySpec};
+use mtro_engine::{AgentSpec, Engine, Frame, Observation, StrategyKind, StrategySpec};
 
 const W: usize = 160;
 const H: usize = 210;
@@ -85,7 +85,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         None => Engine::random(&mgdt::Config::tiny(), 0)?,
     };
     // Breakout's action set (NOOP, FIRE, RIGHT, LEFT) is the one the toy game understands.
-    let spec = AgentSpec::new("Breakout", StrategySpec::named("mgdt")).with_seed(7);
+    let spec = AgentSpec::new("Breakout", StrategySpec::builtin(StrategyKind::Mgdt)).with_seed(7);
     let mut agent = engine.agent(spec)?;
     for episode in 0..2 {
         let mut env = Catch::new(episode + 1);

@@ -62,11 +62,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     let mut cfg = RunConfig::new(engine.game("Pong")?, 2, env);
     cfg.batch = 2;
-    let results = rollout::run_episodes(&cfg, &mut agent, |r| {
-        println!(
-            "Pong episode {}: score {} in {} steps",
-            r.episode_index, r.score, r.steps
-        );
+    let results = rollout::run_episodes(&cfg, &mut agent, |event, _| {
+        if let rollout::RunEvent::Finished(r) = event {
+            println!(
+                "Pong episode {}: score {} in {} steps",
+                r.episode_index, r.score, r.steps
+            );
+        }
         Ok(())
     })?;
     let last = &agent.last_decisions()[0];

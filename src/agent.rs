@@ -4,7 +4,7 @@
 
 use std::sync::Arc;
 
-use mtro::{StrategyParams, Target, TargetReturnStrategy};
+use mtro::{StrategyKind, StrategyParams, Target, TargetReturnStrategy};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rollout::games::Game;
@@ -40,12 +40,12 @@ pub type StrategyFactory = Arc<dyn Fn() -> Box<dyn TargetReturnStrategy> + Send 
 /// Which target-return strategy an agent uses.
 #[derive(Clone)]
 pub enum StrategySpec {
-    /// A built-in strategy by name (`mgdt`, `naive`, `mtro-no-barp`,
-    /// `mtro-no-derd`, `mtro`, `notebook`, `fixed`), with its parameters and,
-    /// for the strategies that need them, the game's offline statistics.
+    /// A built-in strategy (`mgdt`, `naive`, `mtro-no-barp`, `mtro-no-derd`,
+    /// `mtro`, `notebook`, `fixed`), with its parameters and, for the
+    /// strategies that need them, the game's offline statistics.
     Builtin {
-        /// The registry name.
-        name: String,
+        /// Which strategy.
+        kind: StrategyKind,
         /// kappa, l, temperatures, ...; the return grid is taken from the model.
         params: StrategyParams,
         /// The game's offline statistics (`mtro-stats build`).
@@ -58,17 +58,24 @@ pub enum StrategySpec {
 impl std::fmt::Debug for StrategySpec {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            StrategySpec::Builtin { name, .. } => write!(f, "Builtin({name})"),
+            StrategySpec::Builtin { kind, .. } => write!(f, "Builtin({kind})"),
             StrategySpec::Custom(_) => write!(f, "Custom"),
         }
     }
 }
 
+impl From<StrategyKind> for StrategySpec {
+    fn from(kind: StrategyKind) -> Self {
+        StrategySpec::builtin(kind)
+    }
+}
+
 impl StrategySpec {
-    /// A built-in strategy with default parameters and no statistics.
-    pub fn named(name: &str) -> Self {
+    /// A built-in strategy with default parameters and no statistics
+    /// (a name from the command line: `"mtro".parse::<StrategyKind>()?`).
+    pub fn builtin(kind: StrategyKind) -> Self {
         StrategySpec::Builtin {
-            name: name.to_string(),
+            kind,
             params: StrategyParams::default(),
             stats: None,
         }
@@ -82,7 +89,7 @@ impl StrategySpec {
     ) -> Result<Box<dyn TargetReturnStrategy>> {
         match self {
             StrategySpec::Builtin {
-                name,
+                kind,
                 params,
                 stats,
             } => {
@@ -96,7 +103,11 @@ impl StrategySpec {
                 }
                 let mut params = params.clone();
                 params.grid = grid;
-                Ok(mtro::build_strategy(name, &params, stats.as_deref())?)
+                Ok(Box::new(mtro::BuiltinStrategy::new(
+                    *kind,
+                    &params,
+                    stats.as_deref(),
+                )?))
             }
             StrategySpec::Custom(make) => Ok(make()),
         }
@@ -277,9 +288,9 @@ pub struct Observation<'a> {
 /// engine's model.
 ///
 /// ```
-/// use mtro_engine::{AgentSpec, Engine, Frame, Observation, StrategySpec};
+/// use mtro_engine::{AgentSpec, Engine, Frame, Observation, StrategyKind, StrategySpec};
 /// let engine = Engine::random(&mgdt::Config::tiny(), 0)?;
-/// let mut agent = engine.agent(AgentSpec::new("Breakout", StrategySpec::named("mgdt")))?;
+/// let mut agent = engine.agent(AgentSpec::new("Breakout", StrategySpec::builtin(StrategyKind::Mgdt)))?;
 /// let frame = vec![0u8; 210 * 160 * 3];
 /// let obs = Observation { frame: Frame::Rgb { data: &frame, width: 160, height: 210 }, reward: 0.0 };
 /// let action = agent.step(obs)?;

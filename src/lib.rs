@@ -14,10 +14,10 @@
 //!   into the rollout loop ([`EvalAgent`]).
 //!
 //! ```
-//! use mtro_engine::{AgentSpec, Engine, Frame, Observation, StrategySpec};
+//! use mtro_engine::{AgentSpec, Engine, Frame, Observation, StrategyKind, StrategySpec};
 //!
 //! let engine = Engine::random(&mgdt::Config::tiny(), 0)?; // or Engine::load("weights/mgdt-200m.safetensors")?
-//! let mut agent = engine.agent(AgentSpec::new("Pong", StrategySpec::named("mgdt")).with_seed(1))?;
+//! let mut agent = engine.agent(AgentSpec::new("Pong", StrategySpec::builtin(StrategyKind::Mgdt)).with_seed(1))?;
 //! let screen = vec![0u8; 210 * 160]; // your environment's grayscale frame, any size >= 84 x 84
 //! let mut reward = 0.0;
 //! for _ in 0..3 {
@@ -41,7 +41,8 @@ pub use agent::{
 };
 pub use engine::Engine;
 pub use error::{Error, Result};
-pub use eval::EvalAgent;
+pub use eval::{EvalAgent, StepHook, StrategyChoice, TraceSink};
+pub use mtro::StrategyKind;
 
 pub use mgdt;
 pub use mtro;

@@ -3,7 +3,7 @@
 mod common;
 
 use mtro_engine::mtro::stats::OfflineStats;
-use mtro_engine::{Agent, AgentSpec, Engine, Error, Frame, Observation, StrategySpec};
+use mtro_engine::{Agent, AgentSpec, Engine, Error, Frame, Observation, StrategyKind, StrategySpec};
 
 fn engine() -> Engine {
     Engine::load(common::fixture("tiny/model.safetensors")).unwrap()
@@ -26,7 +26,7 @@ fn obs(f: &[u8], reward: f32) -> Observation<'_> {
 fn decisions_are_well_formed() {
     let e = engine();
     let mut agent = e
-        .agent(AgentSpec::new("Breakout", StrategySpec::named("mgdt")).with_seed(3))
+        .agent(AgentSpec::new("Breakout", StrategySpec::builtin(StrategyKind::Mgdt)).with_seed(3))
         .unwrap();
     let f = frame(1);
     for step in 1..=4u64 {
@@ -56,7 +56,7 @@ fn decisions_are_well_formed() {
 #[test]
 fn an_agent_step_is_the_engine_decision_on_its_window() {
     let e = engine();
-    let spec = AgentSpec::new("Pong", StrategySpec::named("mgdt")).with_seed(11);
+    let spec = AgentSpec::new("Pong", StrategySpec::builtin(StrategyKind::Mgdt)).with_seed(11);
     let mut agent = e.agent(spec.clone()).unwrap();
     let f = frame(2);
     agent.step(obs(&f, 0.0)).unwrap();
@@ -77,7 +77,7 @@ fn batched_steps_match_single_steps() {
     let e = engine();
     let make = |i: u64| {
         let game = ["Breakout", "Pong", "MsPacman"][i as usize % 3];
-        e.agent(AgentSpec::new(game, StrategySpec::named("mgdt")).with_seed(100 + i))
+        e.agent(AgentSpec::new(game, StrategySpec::builtin(StrategyKind::Mgdt)).with_seed(100 + i))
             .unwrap()
     };
     let mut batched: Vec<Agent> = (0..5).map(make).collect();
@@ -108,7 +108,7 @@ fn batched_steps_match_single_steps() {
 fn raw_frames_of_any_size_are_preprocessed() {
     let e = engine();
     let mut agent = e
-        .agent(AgentSpec::new("Breakout", StrategySpec::named("mgdt")))
+        .agent(AgentSpec::new("Breakout", StrategySpec::builtin(StrategyKind::Mgdt)))
         .unwrap();
     let rgb = vec![90u8; 250 * 160 * 3];
     agent
@@ -145,32 +145,32 @@ fn raw_frames_of_any_size_are_preprocessed() {
 fn configuration_errors_are_typed_and_clear() {
     let e = engine();
     let err = e
-        .agent(AgentSpec::new("Breakuot", StrategySpec::named("mgdt")))
+        .agent(AgentSpec::new("Breakuot", StrategySpec::builtin(StrategyKind::Mgdt)))
         .unwrap_err();
     assert!(
         err.to_string().contains("Breakout"),
         "close match listed: {err}"
     );
 
-    let err = e
-        .agent(AgentSpec::new("Pong", StrategySpec::named("greedy")))
-        .unwrap_err();
-    assert!(matches!(err, Error::Strategy(_)));
+    // An unknown name fails where it is parsed, listing the valid ones.
+    let err = "greedy".parse::<StrategyKind>().unwrap_err();
     assert!(
-        err.to_string().contains("mtro"),
+        err.to_string().contains("mtro-no-barp"),
         "valid names listed: {err}"
     );
 
     let err = e
-        .agent(AgentSpec::new("Pong", StrategySpec::named("mtro")))
+        .agent(AgentSpec::new("Pong", StrategyKind::Mtro.into()))
         .unwrap_err();
+    assert!(matches!(err, Error::Strategy(_)));
+    assert!(err.to_string().to_lowercase().contains("stat"), "{err}");
     assert!(err.to_string().to_lowercase().contains("stat"), "{err}");
 
     let mut n = vec![0u64; 120];
     n[40] = 3;
     let stats = OfflineStats::from_counts("Breakout", Default::default(), n.clone(), n).unwrap();
     let spec = StrategySpec::Builtin {
-        name: "mtro".into(),
+        kind: StrategyKind::Mtro,
         params: Default::default(),
         stats: Some(std::sync::Arc::new(stats)),
     };
@@ -186,7 +186,7 @@ fn return_logits_reused_from_the_previous_step_are_the_window_first_frames() {
     // exactly the window's own first frame.
     let e = engine();
     let mut agent = e
-        .agent(AgentSpec::new("Breakout", StrategySpec::named("mgdt")).with_seed(5))
+        .agent(AgentSpec::new("Breakout", StrategySpec::builtin(StrategyKind::Mgdt)).with_seed(5))
         .unwrap();
     for step in 0..7 {
         let f = frame(40 + step);

@@ -16,7 +16,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use mtro_engine::mgdt::Config;
-use mtro_engine::{AgentSpec, Engine, Frame, Observation, StrategySpec};
+use mtro_engine::{AgentSpec, Engine, Frame, Observation, StrategyKind, StrategySpec};
 
 struct Counting;
 
@@ -68,7 +68,7 @@ fn steady_state_steps_reuse_the_key_value_cache() {
     assert_eq!(kv_bytes, 1_179_648);
     let engine = Engine::random(&c, 5).unwrap();
     let mut agent = engine
-        .agent(AgentSpec::new("Breakout", StrategySpec::named("mgdt")).with_seed(1))
+        .agent(AgentSpec::new("Breakout", StrategySpec::builtin(StrategyKind::Mgdt)).with_seed(1))
         .unwrap();
     let frames: Vec<Vec<u8>> = (0..16)
         .map(|s| {

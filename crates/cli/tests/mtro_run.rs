@@ -395,6 +395,21 @@ fn shards_merge_and_resume_equal_one_run() {
         ]
     );
 
+    // report checks completeness against the work list of run.json
+    let part = d.path().join("part");
+    let o = mtro_run(&["report", s(&shard0), "--out", s(&part)]);
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("3 of the 6 work items") && err.contains("shard 1/2: 3"),
+        "{err}"
+    );
+    assert!(err.contains("Boxing / mgdt / episode 1"), "{err}");
+    assert!(!part.join("summary.json").exists(), "nothing written");
+    let o = mtro_run(&["report", s(&shard0), "--out", s(&part), "--allow-partial"]);
+    ok(&o);
+    assert_eq!(lines(&part.join("episodes.jsonl")).len(), 3);
+
     // report: shard0 twice (identical duplicates count once) + shard1
     let merged = d.path().join("merged");
     let o = mtro_run(&[
@@ -481,10 +496,32 @@ fn shards_merge_and_resume_equal_one_run() {
     let o = with(&["--out", s(&resumed), "--resume", "--kappa", "3"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(text(&o.stderr).contains("kappa"), "{}", text(&o.stderr));
+    // ... and so are statistics with other contents under the same name
+    // (the same numbers, even: the file's SHA-256 is what run.json keeps)
+    let mut bytes = std::fs::read(&stats).unwrap();
+    bytes.extend_from_slice(b"\n\n");
+    std::fs::write(&stats, bytes).unwrap();
+    let o = with(&["--out", s(&resumed), "--resume"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        text(&o.stderr).contains("other contents (SHA-256"),
+        "{}",
+        text(&o.stderr)
+    );
+    let o = mtro_run(&[
+        "report",
+        s(&shard0),
+        s(&resumed),
+        "--out",
+        s(&d.path().join("m4")),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "same stats file at run time");
 }
 
-#[test]
-fn interrupt_leaves_a_resumable_folder() {
+/// SIGINT and SIGTERM stop the run at the next step with 128 + the
+/// signal's number; the folder resumes to all episodes (the snapshot taken
+/// at the stop continues the episode in flight).
+fn interrupt_leaves_a_resumable_folder(signal: &str, code: i32) {
     let d = tempfile::tempdir().unwrap();
     let out = d.path().join("out");
     let args = [
@@ -519,24 +556,33 @@ fn interrupt_leaves_a_resumable_folder() {
         std::thread::sleep(Duration::from_millis(50));
     }
     let st = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
+        .args([signal, &child.id().to_string()])
         .status()
         .unwrap();
     assert!(st.success());
     let o = child.wait_with_output().unwrap();
     let err = text(&o.stderr);
-    assert_eq!(o.status.code(), Some(130), "{err}");
+    assert_eq!(o.status.code(), Some(code), "{err}");
     assert!(err.contains("--resume"), "{err}");
     let bytes = std::fs::read(&log).unwrap();
     assert_eq!(bytes.last(), Some(&b'\n'), "only complete lines");
     let before = lines(&log);
     assert!(!before.is_empty() && before.len() < 12, "{}", before.len());
     assert!(out.join("summary.json").exists(), "partial summary written");
+    assert!(
+        out.join("inflight/checkpoint.bin").exists(),
+        "the episode in flight was saved"
+    );
 
     let mut a: Vec<&str> = args.to_vec();
     a.push("--resume");
     let o = mtro_run(&a);
     ok(&o);
+    assert!(
+        text(&o.stderr).contains("1 continued from their saved step"),
+        "{}",
+        text(&o.stderr)
+    );
     let after = lines(&log);
     assert_eq!(after.len(), 12);
     assert_eq!(&after[..before.len()], &before[..], "earlier lines kept");
@@ -546,6 +592,208 @@ fn interrupt_leaves_a_resumable_folder() {
         .collect();
     eps.sort_unstable();
     assert_eq!(eps, (0..12).collect::<Vec<_>>());
+    assert!(!out.join("inflight").exists(), "checkpoint removed when done");
+}
+
+#[test]
+fn sigint_exits_130_and_resumes() {
+    interrupt_leaves_a_resumable_folder("-INT", 130);
+}
+
+#[test]
+fn sigterm_exits_143_and_resumes() {
+    interrupt_leaves_a_resumable_folder("-TERM", 143);
+}
+
+/// A failure after the input was accepted (here: the trace's disk is full)
+/// is a runtime failure: exit status 1, not 2.
+#[test]
+fn runtime_failures_exit_1() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("out");
+    let mut a = vec![
+        "--game",
+        "Pong",
+        "--strategy",
+        "mgdt",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "30",
+        "--trace",
+        "/dev/full",
+        "--out",
+        s(&out),
+    ];
+    a.extend(TINY);
+    let o = mtro_run(&a);
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("trace") && !err.contains("panicked"), "{err}");
+}
+
+/// A folder another process is writing (it holds the flock) is refused
+/// with exit 2 before anything is written.
+#[test]
+fn a_locked_output_folder_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    let lock = mtro_cli::FolderLock::acquire(&out, "test").unwrap();
+    let mut a = vec!["--game", "Pong", "--strategy", "mgdt", "--out", s(&out)];
+    a.extend(TINY);
+    user_error(&a, &["another process", ".mtro.lock"], Some(&out));
+    assert!(!out.join("run.json").exists());
+    drop(lock);
+    a.extend(["--episodes", "1", "--max-steps", "5"]);
+    ok(&mtro_run(&a));
+}
+
+/// The episodes.jsonl records without their wall time, sorted.
+fn outcomes(p: &Path) -> Vec<Value> {
+    let mut v: Vec<Value> = lines(p)
+        .into_iter()
+        .map(|mut e| {
+            e.as_object_mut().unwrap().remove("wall_time_s");
+            e
+        })
+        .collect();
+    v.sort_by_key(|e| e.to_string());
+    v
+}
+
+/// The trace's lines, sorted (their order depends on the batch).
+fn sorted_lines(p: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_to_string(p)
+        .unwrap()
+        .lines()
+        .map(str::to_string)
+        .collect();
+    v.sort();
+    v
+}
+
+/// One batch serves every game and strategy of the run, and the outcome
+/// does not depend on what else is in the batch: batch 1 and batch 5 give
+/// the same episodes and the same trace, to the bit.
+#[test]
+fn mixed_batches_do_not_change_episodes() {
+    let d = tempfile::tempdir().unwrap();
+    build_stats(d.path(), "Breakout");
+    build_stats(d.path(), "Pong");
+    let stats = d.path().join("stats");
+    let run = |batch: &str| {
+        let out = d.path().join(format!("b{batch}"));
+        let trace = d.path().join(format!("b{batch}.jsonl"));
+        let mut a = vec![
+            "--game",
+            "Breakout,Pong",
+            "--strategy",
+            "mgdt,mtro",
+            "--episodes",
+            "2",
+            "--max-steps",
+            "40",
+            "--batch",
+            batch,
+            "--stats",
+            s(&stats),
+            "--out",
+            s(&out),
+            "--trace",
+            s(&trace),
+        ];
+        a.extend(TINY);
+        ok(&mtro_run(&a));
+        (outcomes(&out.join("episodes.jsonl")), sorted_lines(&trace))
+    };
+    let (e1, t1) = run("1");
+    let (e5, t5) = run("5");
+    assert_eq!(e1.len(), 8);
+    assert_eq!(e1, e5);
+    assert!(t1 == t5, "traces differ between batch 1 and batch 5");
+}
+
+/// A run killed with SIGKILL at random moments and resumed several times
+/// writes the same episodes (scores, steps, frames, lives, fallbacks) and
+/// the same trace lines as one uninterrupted run: every in-flight episode
+/// continues from its last snapshot, emulator, window, strategy state and
+/// random draws included.
+#[test]
+fn sigkill_and_resume_equal_an_uninterrupted_run() {
+    let d = tempfile::tempdir().unwrap();
+    build_stats(d.path(), "Boxing");
+    let stats = d.path().join("stats");
+    let args = |out: &Path, trace: &Path| -> Vec<String> {
+        let mut a: Vec<String> = [
+            "--game",
+            "Boxing,Pong",
+            "--strategy",
+            "mgdt,mtro-no-derd",
+            "--episodes",
+            "2",
+            "--max-steps",
+            "150",
+            "--batch",
+            "3",
+            "--snapshot-every",
+            "7",
+            "--seed",
+            "4",
+            "--stats",
+        ]
+        .iter()
+        .map(|x| x.to_string())
+        .collect();
+        a.push(s(&stats).into());
+        a.extend(["--out".into(), s(out).into(), "--trace".into(), s(trace).into()]);
+        a.extend(TINY.iter().map(|x| x.to_string()));
+        a
+    };
+    build_stats(d.path(), "Pong");
+    let (whole, whole_trace) = (d.path().join("whole"), d.path().join("whole.jsonl"));
+    let a = args(&whole, &whole_trace);
+    ok(&mtro_run(&a.iter().map(String::as_str).collect::<Vec<_>>()));
+
+    let (cut, cut_trace) = (d.path().join("cut"), d.path().join("cut.jsonl"));
+    let mut a = args(&cut, &cut_trace);
+    a.push("--resume".into());
+    // A fixed LCG picks the kill moments (reproducible, spread over the run).
+    let mut x = 0x5eed_u64;
+    let mut kills = 0;
+    for _ in 0..4 {
+        x = x
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        let wait = Duration::from_millis(300 + (x >> 33) % 900);
+        let mut child = Command::new(env!("CARGO_BIN_EXE_mtro-run"))
+            .args(&a)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(wait);
+        if child.try_wait().unwrap().is_none() {
+            child.kill().unwrap(); // SIGKILL
+            kills += 1;
+        }
+        child.wait().unwrap();
+    }
+    assert!(kills >= 2, "the run ended before it could be killed");
+    assert!(
+        cut.join("inflight/checkpoint.bin").exists(),
+        "a snapshot was written before a kill"
+    );
+    ok(&mtro_run(&a.iter().map(String::as_str).collect::<Vec<_>>()));
+    assert_eq!(
+        outcomes(&cut.join("episodes.jsonl")),
+        outcomes(&whole.join("episodes.jsonl"))
+    );
+    assert!(
+        sorted_lines(&cut_trace) == sorted_lines(&whole_trace),
+        "the trace of the killed and resumed run differs"
+    );
+    same_summary(&whole.join("summary.json"), &cut.join("summary.json"));
 }
 
 /// Asserts a user error: exit 2, one paragraph naming `needles`, and no

@@ -127,6 +127,23 @@ pub trait TargetReturnStrategy: Send {
     fn target_distribution(&mut self, return_logits: &[f32]) -> Result<Target, Error>;
     /// The raw environment reward that followed the step.
     fn observe_reward(&mut self, reward: f32);
+
+    /// The per-episode state (between two steps) as plain numbers, for an
+    /// exact mid-episode resume with [`restore_state`](Self::restore_state);
+    /// `None` (the default): this strategy cannot save it.
+    fn save_state(&self) -> Option<Vec<u64>> {
+        None
+    }
+
+    /// Continues the episode whose state [`save_state`](Self::save_state)
+    /// returned (on an instance built with the same parameters).
+    fn restore_state(&mut self, _state: &[u64]) -> Result<(), Error> {
+        Err(Error::InvalidParameter {
+            name: "strategy state",
+            expected: "a strategy that can save its per-episode state".into(),
+            found: format!("strategy {} without save_state", self.name()),
+        })
+    }
 }
 
 /// The built-in strategies.
@@ -621,6 +638,51 @@ impl TargetReturnStrategy for BuiltinStrategy {
             kl,
             fallback,
         })
+    }
+
+    /// `[kind, fixed_return bits]`, then for BARP `[step, alpha bits, kl
+    /// present, kl bits, p_sum bits...]` (f64 as their bits: exact).
+    fn save_state(&self) -> Option<Vec<u64>> {
+        let mut v = vec![self.kind as u64, self.fixed_return.to_bits()];
+        if let Some(b) = &self.barp {
+            v.extend([
+                b.step as u64,
+                b.alpha.to_bits(),
+                u64::from(b.kl.is_some()),
+                b.kl.unwrap_or(0.0).to_bits(),
+            ]);
+            v.extend(b.p_sum.iter().map(|p| p.to_bits()));
+        }
+        Some(v)
+    }
+
+    fn restore_state(&mut self, state: &[u64]) -> Result<(), Error> {
+        let k = self.params.grid.num_returns;
+        let want = 2 + if self.barp.is_some() { 4 + k } else { 0 };
+        if state.len() != want || state[0] != self.kind as u64 {
+            return Err(Error::InvalidParameter {
+                name: "strategy state",
+                expected: format!("{want} numbers saved by strategy {}", self.kind),
+                found: format!(
+                    "{} numbers of strategy {}",
+                    state.len(),
+                    state
+                        .first()
+                        .and_then(|&i| StrategyKind::ALL.get(i as usize))
+                        .map_or("?", |s| s.name())
+                ),
+            });
+        }
+        self.fixed_return = f64::from_bits(state[1]);
+        if let Some(b) = self.barp.as_mut() {
+            b.step = state[2] as usize;
+            b.alpha = f64::from_bits(state[3]);
+            b.kl = (state[4] != 0).then(|| f64::from_bits(state[5]));
+            for (p, &bits) in b.p_sum.iter_mut().zip(&state[6..]) {
+                *p = f64::from_bits(bits);
+            }
+        }
+        Ok(())
     }
 
     fn observe_reward(&mut self, reward: f32) {

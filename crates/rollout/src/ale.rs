@@ -245,6 +245,53 @@ impl Ale {
         unsafe { ale_sys::getScreenRGB(self.ptr, out.as_mut_ptr()) };
         Ok(())
     }
+
+    /// The emulator's whole state as bytes (ALE's `cloneSystemState`
+    /// serialised): console RAM, CPU, TIA, cartridge, the game's reward and
+    /// lives counters, the frame counters and ALE's random generator. Not
+    /// in it: the last action sticky actions repeat, and the screen buffers.
+    pub fn save_system_state(&mut self) -> Result<Vec<u8>> {
+        // SAFETY: valid instance with a loaded ROM; the state is owned here
+        // and deleted once; `buf` holds exactly `encodeStateLen` bytes.
+        unsafe {
+            let st = ale_sys::cloneSystemState(self.ptr);
+            if st.is_null() {
+                return Err(RolloutError::Worker("cloneSystemState returned null".into()));
+            }
+            let n = ale_sys::encodeStateLen(st);
+            let mut buf = vec![0u8; n.max(0) as usize];
+            ale_sys::encodeState(st, buf.as_mut_ptr().cast(), n);
+            ale_sys::deleteState(st);
+            Ok(buf)
+        }
+    }
+
+    /// Restores a state [`Ale::save_system_state`] wrote for the same ROM.
+    /// ALE cannot check the bytes (it aborts on a malformed state), so
+    /// callers pass only bytes they wrote themselves and checked (the
+    /// snapshot files carry a checksum).
+    pub fn restore_system_state(&mut self, state: &[u8]) -> Result<()> {
+        let len = i32::try_from(state.len())
+            .ok()
+            .filter(|&n| n > 0)
+            .ok_or_else(|| {
+                RolloutError::InvalidInput(format!(
+                    "ALE state: expected 1..2^31 bytes, found {}",
+                    state.len()
+                ))
+            })?;
+        // SAFETY: valid instance with a loaded ROM; `state` is `len` bytes
+        // of a serialised ALEState; the decoded state is deleted once.
+        unsafe {
+            let st = ale_sys::decodeState(state.as_ptr().cast(), len);
+            if st.is_null() {
+                return Err(RolloutError::Worker("decodeState returned null".into()));
+            }
+            ale_sys::restoreSystemState(self.ptr, st);
+            ale_sys::deleteState(st);
+        }
+        Ok(())
+    }
 }
 
 fn check_opts(opts: &AleOptions) -> Result<()> {

@@ -103,6 +103,23 @@ impl StepOutcome {
     }
 }
 
+/// Everything an [`AtariEnv`] needs to continue an episode exactly where
+/// [`AtariEnv::save_state`] left it (between two agent steps).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EnvState {
+    /// The emulator ([`Ale::save_system_state`]).
+    pub ale: Vec<u8>,
+    /// The two grayscale screens of the max-pool buffers (a step cut short
+    /// by game over pools the previous step's screens).
+    pub screens: [Vec<u8>; 2],
+    /// Agent steps taken in the episode.
+    pub steps: u64,
+    /// The life counter after the last step.
+    pub lives: i32,
+    /// Lives lost so far.
+    pub lives_lost: u32,
+}
+
 /// An ALE game with dopamine's preprocessing.
 #[derive(Debug)]
 pub struct AtariEnv {
@@ -235,5 +252,50 @@ impl AtariEnv {
             capped: !game_over && self.steps >= self.cfg.max_steps,
             frame,
         })
+    }
+
+    /// The episode's state between two steps. Refused with sticky actions:
+    /// ALE 0.6 does not save the action it repeats, so a restored episode
+    /// would not continue exactly.
+    pub fn save_state(&mut self) -> Result<EnvState> {
+        if self.cfg.sticky_actions {
+            return Err(RolloutError::InvalidInput(
+                "saving an episode with sticky actions: ALE 0.6 does not save the repeated \
+                 action, so it could not continue exactly"
+                    .into(),
+            ));
+        }
+        Ok(EnvState {
+            ale: self.ale.save_system_state()?,
+            screens: self.screens.clone(),
+            steps: self.steps,
+            lives: self.lives,
+            lives_lost: self.lives_lost,
+        })
+    }
+
+    /// Continues an episode saved by [`AtariEnv::save_state`] with emulator
+    /// seed `seed` (the episode's, so the settings match its start).
+    pub fn restore_state(&mut self, seed: u32, state: &EnvState) -> Result<()> {
+        if self.cfg.sticky_actions {
+            return Err(RolloutError::InvalidInput(
+                "restoring an episode with sticky actions (see AtariEnv::save_state)".into(),
+            ));
+        }
+        let n = self.ale.width() * self.ale.height();
+        if state.screens.iter().any(|s| s.len() != n) {
+            return Err(RolloutError::InvalidInput(format!(
+                "saved screens: expected {n} bytes each, found {} and {}",
+                state.screens[0].len(),
+                state.screens[1].len()
+            )));
+        }
+        self.ale.reload(Self::ale_options(&self.cfg, seed))?;
+        self.ale.restore_system_state(&state.ale)?;
+        self.screens = state.screens.clone();
+        self.steps = state.steps;
+        self.lives = state.lives;
+        self.lives_lost = state.lives_lost;
+        Ok(())
     }
 }

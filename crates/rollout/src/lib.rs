@@ -53,13 +53,17 @@ pub mod preprocess;
 pub mod record;
 pub mod roms;
 pub mod runner;
+pub mod snapshot;
 pub mod window;
 
-pub use env::{episode_seed, AtariEnv, EnvConfig, StepOutcome, STICKY_ACTION_PROBABILITY};
+pub use env::{
+    episode_seed, AtariEnv, EnvConfig, EnvState, StepOutcome, STICKY_ACTION_PROBABILITY,
+};
 pub use error::{Result, RolloutError};
 pub use games::Game;
 pub use record::RecordConfig;
 pub use runner::{
     run_episodes, Agent, EpisodeJob, EpisodeResult, EpisodeStart, RandomAgent, RunConfig, RunError,
-    StepView,
+    RunEvent, StepView,
 };
+pub use snapshot::EpisodeSnapshot;

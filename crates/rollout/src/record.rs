@@ -12,15 +12,16 @@ use image::{Delay, Frame, RgbaImage};
 
 use crate::error::{Result, RolloutError};
 use crate::preprocess::MODEL_FRAME_SIZE;
+use crate::runner::EpisodeJob;
 
 /// Which episodes to record, and where.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct RecordConfig {
     /// Output folder (created when needed).
     pub dir: PathBuf,
-    /// Episode indices recorded as `<dir>/<Game>-ep<index>.gif`.
+    /// Episode indices recorded (of every game and tag) as `<dir>/<Game>-<tag>-ep<index>.gif`.
     pub gif_episodes: BTreeSet<u64>,
-    /// Episode indices whose model frames go to `<dir>/<Game>-ep<index>-frames/NNNNNN.png`.
+    /// Episode indices whose model frames go to `<dir>/<Game>-<tag>-ep<index>-frames/NNNNNN.png`.
     pub png_episodes: BTreeSet<u64>,
 }
 
@@ -31,13 +32,19 @@ impl RecordConfig {
     }
 
     /// GIF path of an episode.
-    pub fn gif_path(&self, game: &str, episode_index: u64) -> PathBuf {
-        self.dir.join(format!("{game}-ep{episode_index:05}.gif"))
+    pub fn gif_path(&self, job: &EpisodeJob) -> PathBuf {
+        self.dir.join(format!(
+            "{}-{}-ep{:05}.gif",
+            job.game.name, job.tag, job.episode_index
+        ))
     }
 
     /// PNG folder of an episode.
-    pub fn png_dir(&self, game: &str, episode_index: u64) -> PathBuf {
-        self.dir.join(format!("{game}-ep{episode_index:05}-frames"))
+    pub fn png_dir(&self, job: &EpisodeJob) -> PathBuf {
+        self.dir.join(format!(
+            "{}-{}-ep{:05}-frames",
+            job.game.name, job.tag, job.episode_index
+        ))
     }
 }
 

@@ -1,23 +1,31 @@
 //! The batched episode loop: every live episode shows its window to the agent
 //! in one [`Agent::act`] call (one model call for the whole batch), then the
 //! environments step in parallel worker threads. When an episode ends, its
-//! slot takes the next pending episode; each finished episode is reported as
+//! slot takes the next pending episode, whatever its game (a batch mixes
+//! games and the caller's tags freely); each finished episode is reported as
 //! it ends.
+//!
+//! With [`RunConfig::snapshot_every`], every live episode is saved
+//! ([`EpisodeSnapshot`]) every that many batched steps and when
+//! [`RunConfig::stop`] is raised, and [`RunConfig::resume`] continues saved
+//! episodes exactly where they were.
 
 use std::collections::VecDeque;
-use std::sync::mpsc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc};
 use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::env::{episode_seed, AtariEnv, EnvConfig};
+use crate::env::{episode_seed, AtariEnv, EnvConfig, EnvState};
 use crate::error::RolloutError;
 use crate::games::{Game, NUM_FULL_ACTIONS};
 use crate::record::{GifRecorder, PngDumper, RecordConfig};
+use crate::snapshot::EpisodeSnapshot;
 use crate::window::Window;
 
-/// What the agent learns when a slot starts an episode.
+/// What the agent learns when a slot starts (or resumes) an episode.
 #[derive(Clone, Debug)]
 pub struct EpisodeStart {
     /// Batch slot the episode plays in.
@@ -28,6 +36,8 @@ pub struct EpisodeStart {
     pub seed: u32,
     /// The game.
     pub game: &'static Game,
+    /// The job's tag ([`EpisodeJob::tag`]).
+    pub tag: u32,
 }
 
 /// One live episode as the agent sees it before choosing an action.
@@ -43,6 +53,8 @@ pub struct StepView<'a> {
     pub window: &'a Window,
     /// The game.
     pub game: &'static Game,
+    /// The job's tag ([`EpisodeJob::tag`]).
+    pub tag: u32,
 }
 
 /// An agent playing a batch of episodes.
@@ -59,6 +71,25 @@ pub trait Agent {
 
     /// The step of `slot` gave `reward`; `done` when its episode ended.
     fn after_step(&mut self, _slot: usize, _reward: f32, _done: bool) {}
+
+    /// The agent's state of the episode in `slot`, between two steps, as
+    /// bytes for [`Agent::resume_episode`]; `None` (the default): this
+    /// agent cannot save episodes, and a run with snapshots fails.
+    fn save_episode(&mut self, _slot: usize) -> Result<Option<Vec<u8>>, Self::Error> {
+        Ok(None)
+    }
+
+    /// Continues a saved episode in `slot` (instead of
+    /// [`Agent::begin_episode`]) from the bytes [`Agent::save_episode`]
+    /// returned; `false` (the default): this agent cannot.
+    fn resume_episode(
+        &mut self,
+        _slot: usize,
+        _info: &EpisodeStart,
+        _state: &[u8],
+    ) -> Result<bool, Self::Error> {
+        Ok(false)
+    }
 }
 
 /// One finished episode.
@@ -68,6 +99,11 @@ pub struct EpisodeResult {
     pub game: &'static str,
     /// Episode index within the run.
     pub episode_index: u64,
+    /// The job's tag ([`EpisodeJob::tag`]).
+    pub tag: u32,
+    /// The batch slot it played in (its agent state is still there while
+    /// the result is reported).
+    pub slot: usize,
     /// Emulator seed.
     pub seed: u32,
     /// Raw (unclipped) score: sum of rewards.
@@ -80,17 +116,31 @@ pub struct EpisodeResult {
     pub lives_lost: u32,
     /// The step cap ended the episode (not a game over).
     pub capped: bool,
-    /// Wall time from reset to the last step.
+    /// Wall time from reset to the last step (over all resumed parts).
     pub wall_time: Duration,
 }
 
 /// One episode to play.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct EpisodeJob {
     /// The game.
     pub game: &'static Game,
     /// Episode index (selects the seed and the recordings).
     pub episode_index: u64,
+    /// The caller's label, passed through to the agent and the result
+    /// (`mtro-run`: which strategy plays); 0 when unused.
+    pub tag: u32,
+}
+
+impl EpisodeJob {
+    /// Episode `episode_index` of `game`, tag 0.
+    pub fn new(game: &'static Game, episode_index: u64) -> EpisodeJob {
+        EpisodeJob {
+            game,
+            episode_index,
+            tag: 0,
+        }
+    }
 }
 
 /// Settings of a run.
@@ -98,7 +148,7 @@ pub struct EpisodeJob {
 pub struct RunConfig {
     /// Environment settings shared by all episodes.
     pub env: EnvConfig,
-    /// Episodes to play, started in this order.
+    /// Episodes to play from their start, in this order (after the resumed ones).
     pub jobs: Vec<EpisodeJob>,
     /// Episodes played at once (the agent's batch size).
     pub batch: usize,
@@ -110,27 +160,43 @@ pub struct RunConfig {
     pub window: usize,
     /// Recordings.
     pub record: RecordConfig,
+    /// Save every live episode every this many batched steps, and when
+    /// `stop` is raised ([`RunEvent::Snapshot`]); 0: never. Needs an agent
+    /// that saves episodes, no recordings and no sticky actions.
+    pub snapshot_every: u64,
+    /// Saved episodes to continue, started before `jobs`.
+    pub resume: Vec<EpisodeSnapshot>,
+    /// Raised from outside (a signal handler): the run stops before its
+    /// next batched step with [`RunError::Interrupted`].
+    pub stop: Option<Arc<AtomicBool>>,
 }
 
 impl RunConfig {
     /// `episodes` episodes (indices 0..episodes) of one game, batch 1, one
-    /// thread, window 4, no recording.
+    /// thread, window 4, no recording, no snapshots.
     pub fn new(game: &'static Game, episodes: u64, env: EnvConfig) -> RunConfig {
         RunConfig {
             env,
-            jobs: (0..episodes)
-                .map(|episode_index| EpisodeJob {
-                    game,
-                    episode_index,
-                })
-                .collect(),
+            jobs: (0..episodes).map(|i| EpisodeJob::new(game, i)).collect(),
             batch: 1,
             threads: 1,
             run_seed: 0,
             window: 4,
             record: RecordConfig::default(),
+            snapshot_every: 0,
+            resume: Vec::new(),
+            stop: None,
         }
     }
+}
+
+/// What [`run_episodes`] reports as it runs.
+#[derive(Debug)]
+pub enum RunEvent<'a> {
+    /// An episode ended.
+    Finished(&'a EpisodeResult),
+    /// Every live episode, saved between two steps (slot order).
+    Snapshot(&'a [EpisodeSnapshot]),
 }
 
 /// Why a run stopped.
@@ -142,9 +208,12 @@ pub enum RunError<E: std::error::Error + Send + Sync + 'static> {
     /// The agent failed.
     #[error("agent failed: {0}")]
     Agent(#[source] E),
-    /// The per-episode callback asked to stop.
+    /// The event callback asked to stop.
     #[error("episode callback failed: {0}")]
     Callback(#[source] Box<dyn std::error::Error + Send + Sync>),
+    /// [`RunConfig::stop`] was raised.
+    #[error("interrupted")]
+    Interrupted,
 }
 
 enum Cmd {
@@ -153,9 +222,16 @@ enum Cmd {
         job: EpisodeJob,
         seed: u32,
     },
+    Restore {
+        slot: usize,
+        snap: Box<EpisodeSnapshot>,
+    },
     Step {
         slot: usize,
         action: u8,
+    },
+    Save {
+        slot: usize,
     },
 }
 
@@ -170,7 +246,24 @@ enum Reply {
         frame: Vec<u8>,
         done: Option<EpisodeResult>,
     },
+    Saved {
+        slot: usize,
+        env: EnvState,
+        score: f64,
+        elapsed: Duration,
+    },
     Failed(RolloutError),
+}
+
+impl Reply {
+    fn slot(&self) -> usize {
+        match self {
+            Reply::Started { slot, .. } | Reply::Stepped { slot, .. } | Reply::Saved { slot, .. } => {
+                *slot
+            }
+            Reply::Failed(_) => usize::MAX,
+        }
+    }
 }
 
 struct Live {
@@ -183,8 +276,11 @@ struct Live {
 struct WorkerSlot {
     env: AtariEnv,
     job: EpisodeJob,
+    slot: usize,
     seed: u32,
     score: f64,
+    /// Wall time of the episode's earlier (resumed) parts.
+    before: Duration,
     started: Instant,
     gif: Option<GifRecorder>,
     png: Option<PngDumper>,
@@ -196,12 +292,30 @@ fn worker(cfg: &RunConfig, rx: mpsc::Receiver<Cmd>, tx: mpsc::Sender<Reply>) {
     for cmd in rx {
         let reply = match cmd {
             Cmd::Start { slot, job, seed } => start(cfg, &mut slots, slot, job, seed),
-            Cmd::Step { slot, action } => step(&mut slots, slot, action, cfg),
+            Cmd::Restore { slot, snap } => restore(cfg, &mut slots, slot, &snap),
+            Cmd::Step { slot, action } => step(&mut slots, slot, action),
+            Cmd::Save { slot } => save(&mut slots, slot),
         };
         let failed = matches!(reply, Reply::Failed(_));
         if tx.send(reply).is_err() || failed {
             return;
         }
+    }
+}
+
+/// The slot's environment for `job`: its current one when the game stays the same.
+fn slot_env(
+    cfg: &RunConfig,
+    slots: &mut Vec<Option<WorkerSlot>>,
+    slot: usize,
+    job: &EpisodeJob,
+) -> Result<AtariEnv, RolloutError> {
+    if slots.len() <= slot {
+        slots.resize_with(slot + 1, || None);
+    }
+    match slots[slot].take() {
+        Some(ws) if ws.job.game.name == job.game.name => Ok(ws.env),
+        _ => AtariEnv::new(job.game, &cfg.env),
     }
 }
 
@@ -213,19 +327,14 @@ fn start(
     seed: u32,
 ) -> Reply {
     let res = (|| -> Result<Vec<u8>, RolloutError> {
-        if slots.len() <= slot {
-            slots.resize_with(slot + 1, || None);
-        }
-        // Keep the slot's emulator when the game stays the same.
-        let env = match slots[slot].take() {
-            Some(ws) if ws.job.game.name == job.game.name => ws.env,
-            _ => AtariEnv::new(job.game, &cfg.env)?,
-        };
+        let env = slot_env(cfg, slots, slot, &job)?;
         let mut ws = WorkerSlot {
             env,
             job,
+            slot,
             seed,
             score: 0.0,
+            before: Duration::ZERO,
             started: Instant::now(),
             gif: None,
             png: None,
@@ -235,18 +344,13 @@ fn start(
         if cfg.record.gif_episodes.contains(&job.episode_index) {
             let (w, h) = (ws.env.ale().width(), ws.env.ale().height());
             ws.rgb = vec![0; w * h * 3];
-            let mut gif = GifRecorder::create(
-                &cfg.record.gif_path(job.game.name, job.episode_index),
-                w,
-                h,
-                cfg.env.frame_skip,
-            )?;
+            let mut gif = GifRecorder::create(&cfg.record.gif_path(&job), w, h, cfg.env.frame_skip)?;
             ws.env.ale().screen_rgb(&mut ws.rgb)?;
             gif.push_rgb(&ws.rgb)?;
             ws.gif = Some(gif);
         }
         if cfg.record.png_episodes.contains(&job.episode_index) {
-            let mut png = PngDumper::create(&cfg.record.png_dir(job.game.name, job.episode_index))?;
+            let mut png = PngDumper::create(&cfg.record.png_dir(&job))?;
             png.push(&frame)?;
             ws.png = Some(png);
         }
@@ -259,7 +363,59 @@ fn start(
     }
 }
 
-fn step(slots: &mut [Option<WorkerSlot>], slot: usize, action: u8, _cfg: &RunConfig) -> Reply {
+fn restore(
+    cfg: &RunConfig,
+    slots: &mut Vec<Option<WorkerSlot>>,
+    slot: usize,
+    snap: &EpisodeSnapshot,
+) -> Reply {
+    let res = (|| -> Result<(), RolloutError> {
+        let job = EpisodeJob {
+            game: snap.game,
+            episode_index: snap.episode_index,
+            tag: snap.tag,
+        };
+        let mut env = slot_env(cfg, slots, slot, &job)?;
+        env.restore_state(snap.seed, &snap.env)?;
+        slots[slot] = Some(WorkerSlot {
+            env,
+            job,
+            slot,
+            seed: snap.seed,
+            score: snap.score,
+            before: snap.elapsed,
+            started: Instant::now(),
+            gif: None,
+            png: None,
+            rgb: Vec::new(),
+        });
+        Ok(())
+    })();
+    match res {
+        Ok(()) => Reply::Started {
+            slot,
+            frame: Vec::new(),
+        },
+        Err(e) => Reply::Failed(e),
+    }
+}
+
+fn save(slots: &mut [Option<WorkerSlot>], slot: usize) -> Reply {
+    let Some(Some(ws)) = slots.get_mut(slot) else {
+        return Reply::Failed(RolloutError::Worker(format!("slot {slot} has no episode")));
+    };
+    match ws.env.save_state() {
+        Ok(env) => Reply::Saved {
+            slot,
+            env,
+            score: ws.score,
+            elapsed: ws.before + ws.started.elapsed(),
+        },
+        Err(e) => Reply::Failed(e),
+    }
+}
+
+fn step(slots: &mut [Option<WorkerSlot>], slot: usize, action: u8) -> Reply {
     let Some(Some(ws)) = slots.get_mut(slot) else {
         return Reply::Failed(RolloutError::Worker(format!("slot {slot} has no episode")));
     };
@@ -276,13 +432,15 @@ fn step(slots: &mut [Option<WorkerSlot>], slot: usize, action: u8, _cfg: &RunCon
         let done = out.done().then(|| EpisodeResult {
             game: ws.job.game.name,
             episode_index: ws.job.episode_index,
+            tag: ws.job.tag,
+            slot: ws.slot,
             seed: ws.seed,
             score: ws.score,
             steps: ws.env.steps(),
             frames: ws.env.frames(),
             lives_lost: ws.env.lives_lost(),
             capped: out.capped,
-            wall_time: ws.started.elapsed(),
+            wall_time: ws.before + ws.started.elapsed(),
         });
         if done.is_some() {
             // Finish the GIF file now rather than when the slot is reused.
@@ -299,18 +457,29 @@ fn step(slots: &mut [Option<WorkerSlot>], slot: usize, action: u8, _cfg: &RunCon
     res.unwrap_or_else(Reply::Failed)
 }
 
-/// Plays every job of `cfg` with `agent`, calling `on_episode` as each episode
-/// ends, and returns all results in the order they finished.
+/// An episode waiting for a slot.
+enum Next {
+    Fresh(EpisodeJob),
+    Resume(Box<EpisodeSnapshot>),
+}
+
+/// Plays every job of `cfg` with `agent` (first the saved episodes of
+/// `cfg.resume`, then `cfg.jobs` from their start), calling `on_event` as
+/// each episode ends and at each snapshot, and returns all results in the
+/// order they finished. The callback gets the agent too (the finished
+/// episode's state is still in its slot).
 ///
 /// ```no_run
-/// use rollout::{games, run_episodes, EnvConfig, RandomAgent, RunConfig};
+/// use rollout::{games, run_episodes, EnvConfig, RandomAgent, RunConfig, RunEvent};
 /// let game = games::lookup("Breakout").unwrap();
 /// let mut cfg = RunConfig::new(game, 4, EnvConfig::default());
 /// cfg.batch = 4;
 /// cfg.threads = 2;
 /// let mut agent = RandomAgent::new(0);
-/// let results = run_episodes(&cfg, &mut agent, |r| {
-///     println!("{} ep {}: {}", r.game, r.episode_index, r.score);
+/// let results = run_episodes(&cfg, &mut agent, |e, _| {
+///     if let RunEvent::Finished(r) = e {
+///         println!("{} ep {}: {}", r.game, r.episode_index, r.score);
+///     }
 ///     Ok(())
 /// })
 /// .unwrap();
@@ -319,11 +488,11 @@ fn step(slots: &mut [Option<WorkerSlot>], slot: usize, action: u8, _cfg: &RunCon
 pub fn run_episodes<A, F>(
     cfg: &RunConfig,
     agent: &mut A,
-    mut on_episode: F,
+    mut on_event: F,
 ) -> Result<Vec<EpisodeResult>, RunError<A::Error>>
 where
     A: Agent,
-    F: FnMut(&EpisodeResult) -> Result<(), Box<dyn std::error::Error + Send + Sync>>,
+    F: FnMut(RunEvent<'_>, &mut A) -> Result<(), Box<dyn std::error::Error + Send + Sync>>,
 {
     cfg.env.validate()?;
     if cfg.batch == 0 || cfg.threads == 0 {
@@ -333,12 +502,23 @@ where
         ))
         .into());
     }
+    let saving = cfg.snapshot_every > 0 || !cfg.resume.is_empty();
+    if saving && (!cfg.record.is_empty() || cfg.env.sticky_actions) {
+        return Err(RolloutError::InvalidInput(
+            "run: snapshots and resumed episodes need no recordings and no sticky actions \
+             (recorders stream to files, and ALE 0.6 does not save the repeated action)"
+                .into(),
+        )
+        .into());
+    }
     Window::new(cfg.window)?;
-    let slots_n = cfg.batch.min(cfg.jobs.len());
+    let total = cfg.jobs.len() + cfg.resume.len();
+    let slots_n = cfg.batch.min(total);
     if slots_n == 0 {
         return Ok(Vec::new());
     }
     let threads = cfg.threads.min(slots_n);
+    let stopped = || cfg.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst));
 
     std::thread::scope(|scope| {
         let (reply_tx, reply_rx) = mpsc::channel::<Reply>();
@@ -362,60 +542,168 @@ where
                 Err(_) => Err(RolloutError::Worker("environment worker exited".into())),
             }
         };
+        // `n` replies, in slot order so callbacks and the agent see a
+        // deterministic sequence whatever the threads' timing.
+        let recv_n = |n: usize| -> Result<Vec<Reply>, RolloutError> {
+            let mut v = (0..n).map(|_| recv()).collect::<Result<Vec<_>, _>>()?;
+            v.sort_by_key(Reply::slot);
+            Ok(v)
+        };
 
-        let mut pending: VecDeque<EpisodeJob> = cfg.jobs.iter().copied().collect();
+        let mut pending: VecDeque<Next> = cfg
+            .resume
+            .iter()
+            .map(|s| Next::Resume(Box::new(s.clone())))
+            .chain(cfg.jobs.iter().map(|&j| Next::Fresh(j)))
+            .collect();
         let mut live: Vec<Option<Live>> = (0..slots_n).map(|_| None).collect();
-        let mut results = Vec::with_capacity(cfg.jobs.len());
+        let mut results = Vec::with_capacity(total);
 
-        // Starts the next pending episode in each of `free` slots.
+        // Starts (or resumes) the next pending episode in each of `free` slots.
         let start_slots = |free: &[usize],
                            live: &mut Vec<Option<Live>>,
-                           pending: &mut VecDeque<EpisodeJob>,
+                           pending: &mut VecDeque<Next>,
                            agent: &mut A|
          -> Result<(), RunError<A::Error>> {
             let mut started = Vec::new();
             for &slot in free {
-                if let Some(job) = pending.pop_front() {
-                    let seed = episode_seed(cfg.run_seed, job.episode_index);
-                    send(Cmd::Start { slot, job, seed }, slot)?;
-                    started.push((slot, job, seed));
-                }
+                let Some(next) = pending.pop_front() else {
+                    break;
+                };
+                let job = match &next {
+                    Next::Fresh(job) => {
+                        let seed = episode_seed(cfg.run_seed, job.episode_index);
+                        send(
+                            Cmd::Start {
+                                slot,
+                                job: *job,
+                                seed,
+                            },
+                            slot,
+                        )?;
+                        *job
+                    }
+                    Next::Resume(s) => {
+                        send(
+                            Cmd::Restore {
+                                slot,
+                                snap: s.clone(),
+                            },
+                            slot,
+                        )?;
+                        EpisodeJob {
+                            game: s.game,
+                            episode_index: s.episode_index,
+                            tag: s.tag,
+                        }
+                    }
+                };
+                started.push((slot, job, next));
             }
-            for _ in 0..started.len() {
-                let Reply::Started { slot, frame } = recv()? else {
+            for r in recv_n(started.len())? {
+                let Reply::Started { slot, frame } = r else {
                     return Err(RolloutError::Worker("unexpected worker reply".into()).into());
                 };
-                let (_, job, seed) = *started
+                let (_, job, next) = started
                     .iter()
                     .find(|(s, _, _)| *s == slot)
                     .ok_or_else(|| RolloutError::Worker("reply for an idle slot".into()))?;
-                let mut window = Window::new(cfg.window)?;
-                window.reset(&frame)?;
-                agent
-                    .begin_episode(
-                        slot,
-                        &EpisodeStart {
-                            slot,
-                            episode_index: job.episode_index,
-                            seed,
-                            game: job.game,
-                        },
-                    )
-                    .map_err(RunError::Agent)?;
+                let (seed, window, step) = match next {
+                    Next::Fresh(_) => {
+                        let mut window = Window::new(cfg.window)?;
+                        window.reset(&frame)?;
+                        (episode_seed(cfg.run_seed, job.episode_index), window, 1)
+                    }
+                    Next::Resume(s) => (s.seed, s.window.clone(), s.step),
+                };
+                let info = EpisodeStart {
+                    slot,
+                    episode_index: job.episode_index,
+                    seed,
+                    game: job.game,
+                    tag: job.tag,
+                };
+                match next {
+                    Next::Fresh(_) => agent.begin_episode(slot, &info).map_err(RunError::Agent)?,
+                    Next::Resume(s) => {
+                        if !agent
+                            .resume_episode(slot, &info, &s.agent)
+                            .map_err(RunError::Agent)?
+                        {
+                            return Err(RolloutError::InvalidInput(
+                                "run: the agent cannot resume saved episodes".into(),
+                            )
+                            .into());
+                        }
+                    }
+                }
                 live[slot] = Some(Live {
-                    job,
+                    job: *job,
                     seed,
                     window,
-                    step: 1,
+                    step,
                 });
             }
             Ok(())
         };
 
+        // Saves every live episode and hands the snapshots to the callback.
+        let snapshot = |live: &[Option<Live>],
+                        agent: &mut A,
+                        on_event: &mut F|
+         -> Result<(), RunError<A::Error>> {
+            let order: Vec<usize> = (0..slots_n).filter(|&s| live[s].is_some()).collect();
+            if order.is_empty() {
+                return Ok(());
+            }
+            for &slot in &order {
+                send(Cmd::Save { slot }, slot)?;
+            }
+            let mut snaps = Vec::with_capacity(order.len());
+            for r in recv_n(order.len())? {
+                let Reply::Saved {
+                    slot,
+                    env,
+                    score,
+                    elapsed,
+                } = r
+                else {
+                    return Err(RolloutError::Worker("unexpected worker reply".into()).into());
+                };
+                let l = live[slot].as_ref().expect("live slot");
+                let bytes = agent
+                    .save_episode(slot)
+                    .map_err(RunError::Agent)?
+                    .ok_or_else(|| {
+                        RolloutError::InvalidInput("run: the agent cannot save episodes".into())
+                    })?;
+                snaps.push(EpisodeSnapshot {
+                    game: l.job.game,
+                    tag: l.job.tag,
+                    episode_index: l.job.episode_index,
+                    seed: l.seed,
+                    step: l.step,
+                    score,
+                    elapsed,
+                    window: l.window.clone(),
+                    env,
+                    agent: bytes,
+                });
+            }
+            on_event(RunEvent::Snapshot(&snaps), agent).map_err(RunError::Callback)
+        };
+
         let all: Vec<usize> = (0..slots_n).collect();
         start_slots(&all, &mut live, &mut pending, agent)?;
         let mut actions = vec![0u8; slots_n];
+        let mut batched_steps = 0u64;
         loop {
+            if stopped() {
+                if cfg.snapshot_every > 0 {
+                    snapshot(&live, agent, &mut on_event)?;
+                }
+                return Err(RunError::Interrupted);
+            }
             let order: Vec<usize> = (0..slots_n).filter(|&s| live[s].is_some()).collect();
             if order.is_empty() {
                 break;
@@ -430,6 +718,7 @@ where
                         step: l.step,
                         window: &l.window,
                         game: l.job.game,
+                        tag: l.job.tag,
                     }
                 })
                 .collect();
@@ -443,18 +732,8 @@ where
                 }
                 send(Cmd::Step { slot, action }, slot)?;
             }
-            let mut replies = Vec::with_capacity(order.len());
-            for _ in 0..order.len() {
-                replies.push(recv()?);
-            }
-            // Handle replies in slot order so callbacks and the agent see a
-            // deterministic sequence whatever the threads' timing.
-            replies.sort_by_key(|r| match r {
-                Reply::Stepped { slot, .. } | Reply::Started { slot, .. } => *slot,
-                Reply::Failed(_) => usize::MAX,
-            });
             let mut freed = Vec::new();
-            for r in replies {
+            for r in recv_n(order.len())? {
                 let Reply::Stepped {
                     slot,
                     reward,
@@ -474,7 +753,7 @@ where
                 agent.after_step(slot, reward, done.is_some());
                 if let Some(res) = done {
                     debug_assert_eq!(res.seed, l.seed);
-                    on_episode(&res).map_err(RunError::Callback)?;
+                    on_event(RunEvent::Finished(&res), agent).map_err(RunError::Callback)?;
                     results.push(res);
                     live[slot] = None;
                     freed.push(slot);
@@ -482,6 +761,10 @@ where
             }
             if !freed.is_empty() && !pending.is_empty() {
                 start_slots(&freed, &mut live, &mut pending, agent)?;
+            }
+            batched_steps += 1;
+            if cfg.snapshot_every > 0 && batched_steps % cfg.snapshot_every == 0 {
+                snapshot(&live, agent, &mut on_event)?;
             }
         }
         drop(cmd_txs);
@@ -529,5 +812,29 @@ impl Agent for RandomAgent {
             *out = set[rng.random_range(0..set.len())];
         }
         Ok(())
+    }
+
+    fn save_episode(&mut self, slot: usize) -> Result<Option<Vec<u8>>, Self::Error> {
+        Ok(self
+            .rngs
+            .get(slot)
+            .and_then(Option::as_ref)
+            .map(|(rng, _)| rng.get_word_pos().to_le_bytes().to_vec()))
+    }
+
+    fn resume_episode(
+        &mut self,
+        slot: usize,
+        info: &EpisodeStart,
+        state: &[u8],
+    ) -> Result<bool, Self::Error> {
+        let Ok(pos) = <[u8; 16]>::try_from(state) else {
+            return Ok(false);
+        };
+        self.begin_episode(slot, info)?;
+        if let Some((rng, _)) = self.rngs[slot].as_mut() {
+            rng.set_word_pos(u128::from_le_bytes(pos));
+        }
+        Ok(true)
     }
 }

@@ -123,4 +123,29 @@ impl Window {
     pub fn rewards(&self) -> &[f32] {
         &self.rewards
     }
+
+    /// A window from saved contents (what [`Window::frames`],
+    /// [`Window::actions`] and [`Window::rewards`] returned), checked for
+    /// consistent lengths and valid actions.
+    pub fn from_parts(frames: Vec<u8>, actions: Vec<u8>, rewards: Vec<f32>) -> Result<Window> {
+        let t = actions.len();
+        if t == 0 || rewards.len() != t || frames.len() != t * MODEL_FRAME_LEN {
+            return Err(RolloutError::InvalidInput(format!(
+                "saved window: expected T actions, T rewards and T x {MODEL_FRAME_LEN} frame \
+                 bytes with T >= 1, found {} actions, {} rewards, {} frame bytes",
+                t,
+                rewards.len(),
+                frames.len()
+            )));
+        }
+        if let Some(&action) = actions.iter().find(|&&a| a as usize >= NUM_FULL_ACTIONS) {
+            return Err(RolloutError::InvalidAction { action });
+        }
+        Ok(Window {
+            t,
+            frames,
+            actions,
+            rewards,
+        })
+    }
 }

@@ -3,12 +3,17 @@
 mod common;
 
 use rollout::runner::{Agent, EpisodeStart, StepView};
-use rollout::{games, run_episodes, EnvConfig, RandomAgent, RecordConfig, RunConfig, RunError};
+use rollout::{
+    games, run_episodes, EnvConfig, EpisodeJob, EpisodeSnapshot, RandomAgent, RecordConfig,
+    RunConfig, RunError, RunEvent,
+};
 
 fn results_of(cfg: &RunConfig) -> Vec<rollout::EpisodeResult> {
     let mut seen = Vec::new();
-    let mut res = run_episodes(cfg, &mut RandomAgent::new(11), |r| {
-        seen.push(r.episode_index);
+    let mut res = run_episodes(cfg, &mut RandomAgent::new(11), |e, _| {
+        if let RunEvent::Finished(r) = e {
+            seen.push(r.episode_index);
+        }
         Ok(())
     })
     .unwrap();
@@ -108,8 +113,8 @@ fn recording_writes_gif_and_numbered_pngs() {
         }
     }
     let mut agent = Keep(Vec::new());
-    run_episodes(&cfg, &mut agent, |_| Ok(())).unwrap();
-    let frames = cfg.record.png_dir("Pong", 0);
+    run_episodes(&cfg, &mut agent, |_, _| Ok(())).unwrap();
+    let frames = cfg.record.png_dir(&EpisodeJob::new(game, 0));
     let mut names: Vec<String> = std::fs::read_dir(&frames)
         .unwrap()
         .map(|e| e.unwrap().file_name().into_string().unwrap())
@@ -128,8 +133,8 @@ fn recording_writes_gif_and_numbered_pngs() {
         assert_eq!((img.width(), img.height()), (84, 84));
         assert_eq!(img.as_raw(), seen, "frame {i}");
     }
-    assert!(!cfg.record.gif_path("Pong", 0).exists());
-    let gif = std::fs::File::open(cfg.record.gif_path("Pong", 1)).unwrap();
+    assert!(!cfg.record.gif_path(&EpisodeJob::new(game, 0)).exists());
+    let gif = std::fs::File::open(cfg.record.gif_path(&EpisodeJob::new(game, 1))).unwrap();
     let dec = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(gif)).unwrap();
     use image::AnimationDecoder;
     let gframes = dec.into_frames().collect_frames().unwrap();
@@ -169,7 +174,7 @@ fn agent_errors_and_bad_actions_propagate() {
             fail_at: 3,
             action: 0,
         },
-        |_| Ok(()),
+        |_, _| Ok(()),
     )
     .unwrap_err();
     assert!(matches!(e, RunError::Agent(Boom)), "{e}");
@@ -179,13 +184,102 @@ fn agent_errors_and_bad_actions_propagate() {
             fail_at: 99,
             action: 18,
         },
-        |_| Ok(()),
+        |_, _| Ok(()),
     )
     .unwrap_err();
     assert!(e.to_string().contains("invalid action 18"), "{e}");
-    let e = run_episodes(&cfg, &mut RandomAgent::new(0), |_| Err("disk full".into())).unwrap_err();
+    let e = run_episodes(&cfg, &mut RandomAgent::new(0), |_, _| Err("disk full".into()))
+        .unwrap_err();
     assert!(
         matches!(e, RunError::Callback(_)) && e.to_string().contains("disk full"),
         "{e}"
     );
+}
+
+/// The outcome of a result, without its wall time and slot.
+fn outcome(r: &rollout::EpisodeResult) -> (String, u32, u64, u32, f64, u64, u64, u32, bool) {
+    (
+        r.game.to_string(),
+        r.tag,
+        r.episode_index,
+        r.seed,
+        r.score,
+        r.steps,
+        r.frames,
+        r.lives_lost,
+        r.capped,
+    )
+}
+
+/// Mixed games and tags in one batch play exactly as one episode at a time;
+/// and a run stopped at any snapshot and continued from it (in a fresh
+/// emulator, with another batch size) ends every episode exactly as the
+/// uninterrupted run: the emulator state (RAM, CPU, RNG), the pooling
+/// buffers, the window and the agent's draws all survive the round trip
+/// through bytes.
+#[test]
+fn snapshots_continue_episodes_exactly() {
+    let (pong, breakout) = (
+        games::lookup("Pong").unwrap(),
+        games::lookup("Breakout").unwrap(),
+    );
+    let mut cfg = RunConfig::new(pong, 0, common::short(90));
+    cfg.run_seed = 5;
+    cfg.jobs = (0..3)
+        .flat_map(|i| {
+            [
+                EpisodeJob::new(pong, i),
+                EpisodeJob {
+                    tag: 1,
+                    ..EpisodeJob::new(breakout, i)
+                },
+            ]
+        })
+        .collect();
+    let sorted = |mut v: Vec<rollout::EpisodeResult>| {
+        let mut o: Vec<_> = v.drain(..).map(|r| outcome(&r)).collect();
+        o.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        o
+    };
+    let one_at_a_time = sorted(results_of(&cfg));
+    cfg.batch = 4;
+    cfg.threads = 2;
+    assert_eq!(sorted(results_of(&cfg)), one_at_a_time, "batch composition");
+
+    // Stop after the first snapshot (taken after 25 batched steps), then resume.
+    cfg.snapshot_every = 25;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    cfg.stop = Some(stop.clone());
+    let mut first = Vec::new();
+    let mut snaps: Vec<EpisodeSnapshot> = Vec::new();
+    let e = run_episodes(&cfg, &mut RandomAgent::new(11), |e, _| {
+        match e {
+            RunEvent::Finished(r) => first.push(outcome(r)),
+            RunEvent::Snapshot(s) => {
+                snaps = s
+                    .iter()
+                    .map(|x| EpisodeSnapshot::from_bytes(&x.to_bytes()).unwrap())
+                    .collect();
+                stop.store(true, std::sync::atomic::Ordering::SeqCst);
+            }
+        }
+        Ok(())
+    })
+    .unwrap_err();
+    assert!(matches!(e, RunError::Interrupted), "{e}");
+    assert_eq!(snaps.len(), 4, "every slot was live");
+    assert!(snaps.iter().all(|s| s.step > 1));
+    let in_flight: Vec<(u32, u64)> = snaps.iter().map(|s| (s.tag, s.episode_index)).collect();
+    let done: Vec<(u32, u64)> = first.iter().map(|o| (o.1, o.2)).collect();
+    let mut resume = cfg.clone();
+    resume.batch = 3;
+    resume.stop = None;
+    resume.resume = snaps;
+    resume.jobs.retain(|j| {
+        !in_flight.contains(&(j.tag, j.episode_index)) && !done.contains(&(j.tag, j.episode_index))
+    });
+    let mut all = first;
+    all.extend(sorted(results_of(&resume)));
+    all.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    assert_eq!(all, one_at_a_time, "resumed from the snapshot");
 }

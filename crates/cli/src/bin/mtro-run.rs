@@ -8,18 +8,19 @@
 //! mtro-run report runs/s0 runs/s1 ... --out runs/all
 //! ```
 //!
-//! See `docs/mtro-run.md`. User errors print one paragraph and exit with
-//! status 2 before any episode starts; Ctrl-C / SIGTERM stop at the next
-//! step, keep every finished episode and exit with status 130 (`--resume`
+//! See `docs/mtro-run.md`. Exit status: 0 done; 2 a user or input error
+//! (one paragraph, before any episode starts); 1 a runtime failure (I/O,
+//! the emulator); 130 / 143 stopped by SIGINT / SIGTERM at the next step,
+//! every finished episode kept and the episodes in flight saved (`--resume`
 //! continues).
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 use std::sync::Arc;
 
 use clap::Parser;
 use mtro_cli::exit_on_error;
 use mtro_cli::run::args::{Cli, Command};
-use mtro_cli::run::exec::{self, Outcome, INTERRUPTED_EXIT};
+use mtro_cli::run::exec::{self, Outcome};
 
 fn main() {
     let cli = Cli::parse();
@@ -31,28 +32,64 @@ fn main() {
     exit_on_error(real_main(cli));
 }
 
+/// Blocks SIGINT and SIGTERM in every thread (this runs before any thread
+/// starts, and threads inherit the mask) and takes them on a thread of its
+/// own with `sigwait`, which says which signal came: the first sets `stop`
+/// and `signal`, a second exits at once with 128 + its number.
+fn catch_signals(stop: Arc<AtomicBool>, signal: Arc<AtomicI32>) -> anyhow::Result<()> {
+    // SAFETY: plain libc calls on a local, initialised signal set.
+    let set = unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        libc::sigaddset(&mut set, libc::SIGINT);
+        libc::sigaddset(&mut set, libc::SIGTERM);
+        let rc = libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut());
+        if rc != 0 {
+            anyhow::bail!(
+                "cannot block SIGINT/SIGTERM: {}",
+                std::io::Error::from_raw_os_error(rc)
+            );
+        }
+        set
+    };
+    std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(move || loop {
+            let mut sig: libc::c_int = 0;
+            // SAFETY: `set` is a valid signal set, `sig` a valid out pointer.
+            if unsafe { libc::sigwait(&set, &mut sig) } != 0 {
+                continue;
+            }
+            if signal.swap(sig, Ordering::SeqCst) != 0 {
+                // A second signal: stop now (episodes.jsonl holds only
+                // complete lines or at most one partial last line, which
+                // --resume cuts off; the last snapshot stays valid).
+                eprintln!("mtro-run: second signal, exiting now");
+                std::process::exit(128 + sig);
+            }
+            stop.store(true, Ordering::SeqCst);
+            eprintln!(
+                "mtro-run: {} received: stopping after the current step, saving the episodes \
+                 in flight (again to exit now)",
+                if sig == libc::SIGTERM { "SIGTERM" } else { "SIGINT" }
+            );
+        })
+        .map_err(|e| anyhow::anyhow!("cannot start the signal thread: {e}"))?;
+    Ok(())
+}
+
 fn real_main(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Some(Command::Report(r)) => exec::report(&r.dirs, &r.out, r.plot),
+        Some(Command::Report(r)) => exec::report(&r),
         None => {
             let stop = Arc::new(AtomicBool::new(false));
-            let flag = stop.clone();
-            ctrlc::set_handler(move || {
-                if flag.swap(true, Ordering::SeqCst) {
-                    // A second signal: stop now (episodes.jsonl holds only
-                    // complete lines or at most one partial last line,
-                    // which --resume cuts off).
-                    eprintln!("mtro-run: second interrupt, exiting now");
-                    std::process::exit(INTERRUPTED_EXIT);
-                }
-                eprintln!(
-                    "mtro-run: interrupt received: stopping after the current step (again to exit now)"
-                );
-            })
-            .map_err(|e| anyhow::anyhow!("cannot install the Ctrl-C handler: {e}"))?;
+            let signal = Arc::new(AtomicI32::new(0));
+            catch_signals(stop.clone(), signal.clone())?;
             match exec::run(&cli.run, stop)? {
                 Outcome::Completed => Ok(()),
-                Outcome::Interrupted => std::process::exit(INTERRUPTED_EXIT),
+                Outcome::Interrupted => {
+                    std::process::exit(128 + signal.load(Ordering::SeqCst).max(1))
+                }
             }
         }
     }

@@ -11,6 +11,9 @@ use super::work::Shard;
 /// Default weights file (the converted release checkpoint, see `weights/README.md`).
 pub const DEFAULT_WEIGHTS: &str = "weights/mgdt-200m.safetensors";
 
+/// Default `--snapshot-every`: the measured cost is in docs/mtro-run.md.
+pub const DEFAULT_SNAPSHOT_EVERY: u64 = 100;
+
 /// `mtro-run`: plays Atari episodes with MGDT and a target-return strategy
 /// and writes the numbers a paper reports.
 #[derive(Debug, Parser)]
@@ -53,6 +56,9 @@ pub struct ReportArgs {
     /// Also draw scores.png and hns.png into OUT/plots.
     #[arg(long)]
     pub plot: bool,
+    /// Merge even when work items of the inputs' run.json are missing (listed on stderr).
+    #[arg(long)]
+    pub allow_partial: bool,
 }
 
 /// Size of a `--weights random` model.
@@ -157,6 +163,9 @@ pub struct RunArgs {
     /// Continue the run in --out: skip the episodes already in its episodes.jsonl.
     #[arg(long)]
     pub resume: bool,
+    /// Save every in-flight episode's whole state to DIR/inflight every N batched steps (and on SIGINT/SIGTERM), so --resume continues it exactly; 0: never.
+    #[arg(long, default_value_t = DEFAULT_SNAPSHOT_EVERY, value_name = "N")]
+    pub snapshot_every: u64,
     /// Run only work item k (game, strategy, episode) with k mod N == I (I from 0).
     #[arg(long, value_name = "I/N")]
     pub shard: Option<Shard>,

@@ -68,6 +68,7 @@ impl EpisodeRecord {
 pub struct EpisodeLog {
     path: PathBuf,
     file: File,
+    len: u64,
 }
 
 impl EpisodeLog {
@@ -78,10 +79,25 @@ impl EpisodeLog {
             .append(true)
             .open(path)
             .with_context(|| format!("cannot open {} for appending", path.display()))?;
+        let len = file
+            .metadata()
+            .with_context(|| format!("cannot read the size of {}", path.display()))?
+            .len();
         Ok(EpisodeLog {
             path: path.to_path_buf(),
             file,
+            len,
         })
+    }
+
+    /// The file's length in bytes (every line appended so far included).
+    pub fn len(&self) -> u64 {
+        self.len
+    }
+
+    /// Whether the file is empty.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
     }
 
     /// Appends one line (single write, then fsync).
@@ -91,7 +107,9 @@ impl EpisodeLog {
         self.file
             .write_all(&line)
             .and_then(|_| self.file.sync_data())
-            .with_context(|| format!("cannot append to {}", self.path.display()))
+            .with_context(|| format!("cannot append to {}", self.path.display()))?;
+        self.len += line.len() as u64;
+        Ok(())
     }
 }
 

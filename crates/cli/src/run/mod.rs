@@ -9,7 +9,10 @@
 //!
 //! - [`args`]: the command line;
 //! - [`work`]: games, strategies, work items and `--shard`;
-//! - [`exec`]: checks, the run loop, interruption, `report`;
+//! - [`exec`]: plan (checks, resume), play (the batched run loop,
+//!   snapshots, interruption), finish (summary, plots), and `report`;
+//! - [`progress`]: the progress bar and log lines;
+//! - [`inflight`]: the in-flight checkpoint behind the exact mid-episode resume;
 //! - [`episodes`]: `episodes.jsonl` (append, read, resume, merge);
 //! - [`settings`]: `run.json`, what `--resume` and `report` compare;
 //! - [`scores`], [`paper`], [`summary`]: the numbers of `summary.json` / `.md`;
@@ -19,8 +22,10 @@ pub mod args;
 pub mod charts;
 pub mod episodes;
 pub mod exec;
+pub mod inflight;
 pub mod media;
 pub mod paper;
+pub mod progress;
 pub mod scores;
 pub mod settings;
 pub mod summary;

@@ -32,6 +32,11 @@ pub struct WeightsId {
     pub random_size: Option<String>,
     /// `--random-seed` of a random model.
     pub random_seed: Option<u64>,
+    /// SHA-256 (hex) of the file's safetensors header (its length prefix
+    /// and JSON: every tensor's name, shape, type and offset); `None` for a
+    /// random model.
+    #[serde(default)]
+    pub header_sha256: Option<String>,
     /// The model's configuration.
     pub config: mgdt::Config,
 }
@@ -49,6 +54,9 @@ pub struct StatsId {
     pub episodes: u64,
     /// Total count.
     pub n_total: u64,
+    /// SHA-256 (hex) of the file's bytes.
+    #[serde(default)]
+    pub sha256: String,
 }
 
 /// Everything that decides an episode's outcome.
@@ -91,6 +99,14 @@ impl RunSettings {
         let a = serde_json::to_value(self).unwrap_or_default();
         let b = serde_json::to_value(other).unwrap_or_default();
         let mut out = Vec::new();
+        if self.weights.header_sha256 != other.weights.header_sha256 {
+            out.push(format!(
+                "the weights file's header differs (SHA-256 {} vs {}): another checkpoint or \
+                 conversion",
+                self.weights.header_sha256.as_deref().unwrap_or("none"),
+                other.weights.header_sha256.as_deref().unwrap_or("none")
+            ));
+        }
         if let (Some(a), Some(b)) = (a.as_object(), b.as_object()) {
             for (k, va) in a {
                 if k == "stats" {
@@ -104,7 +120,12 @@ impl RunSettings {
         }
         for (g, s) in &self.stats {
             if let Some(o) = other.stats.get(g) {
-                if s != o {
+                if s.sha256 != o.sha256 {
+                    out.push(format!(
+                        "the statistics file of {g} ({}) has other contents (SHA-256 {} vs {})",
+                        s.file, s.sha256, o.sha256
+                    ));
+                } else if s != o {
                     out.push(format!(
                         "statistics of {g}: {} vs {}",
                         serde_json::to_string(s).unwrap_or_default(),
@@ -124,6 +145,20 @@ impl RunSettings {
     }
 }
 
+/// The work list of a run: the whole list every shard slices (what
+/// `report` checks the merged episodes against) and this folder's slice.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorkList {
+    /// Canonical game names, in order.
+    pub games: Vec<String>,
+    /// Strategy names, in order.
+    pub strategies: Vec<String>,
+    /// Episodes per game and strategy.
+    pub episodes: u64,
+    /// `--shard` (`I/N`; `0/1` unsharded).
+    pub shard: String,
+}
+
 /// The contents of `run.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RunFile {
@@ -131,6 +166,10 @@ pub struct RunFile {
     pub format: String,
     /// The outcome-deciding settings.
     pub settings: RunSettings,
+    /// The work list (runs only; `None` in a report's folder and in folders
+    /// of older versions).
+    #[serde(default)]
+    pub work: Option<WorkList>,
     /// The last invocation (for the record; never compared).
     pub invocation: serde_json::Value,
 }

@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use mgdt::{Config, MatmulBackend, Precision};
 use mtro_engine::rollout::window::Window;
-use mtro_engine::{AgentSpec, Engine, PolicyState, StrategySpec};
+use mtro_engine::{AgentSpec, Engine, PolicyState, StrategyKind, StrategySpec};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -268,7 +268,7 @@ pub fn time_steps(
         let mut w = Window::new(t)?;
         w.reset(&pool[i % FRAME_POOL])?;
         windows.push(w);
-        let spec = AgentSpec::new(game, StrategySpec::named("mgdt")).with_seed(seed + i as u64);
+        let spec = AgentSpec::new(game, StrategySpec::builtin(StrategyKind::Mgdt)).with_seed(seed + i as u64);
         states.push(engine.policy_state(&spec)?);
     }
     let mut ms = Vec::with_capacity(steps);

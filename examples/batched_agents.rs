@@ -14,7 +14,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let games = ["Breakout", "Pong", "MsPacman", "Qbert"];
     let mut agents: Vec<Agent> = (0..8)
         .map(|i| {
-            let spec = AgentSpec::new(games[i % games.len()], StrategySpec::builtin(StrategyKind::Mgdt));
+            let spec = AgentSpec::new(
+                games[i % games.len()],
+                StrategySpec::builtin(StrategyKind::Mgdt),
+            );
             engine.agent(spec.with_seed(i as u64))
         })
         .collect::<Result<_, _>>()?;

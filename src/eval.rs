@@ -309,9 +309,7 @@ impl<H: StepHook> rollout::Agent for EvalAgent<H> {
         let stream = u64_of(take(8)?);
         let word_pos = u128::from_le_bytes(take(16)?.try_into().expect("16 bytes"));
         let n = u64_of(take(8)?) as usize;
-        let values: Vec<u64> = (0..n)
-            .map(|_| take(8).map(u64_of))
-            .collect::<Result<_>>()?;
+        let values: Vec<u64> = (0..n).map(|_| take(8).map(u64_of)).collect::<Result<_>>()?;
         if at != body.len() {
             return Err(bad_state("trailing bytes"));
         }

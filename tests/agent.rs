@@ -3,7 +3,9 @@
 mod common;
 
 use mtro_engine::mtro::stats::OfflineStats;
-use mtro_engine::{Agent, AgentSpec, Engine, Error, Frame, Observation, StrategyKind, StrategySpec};
+use mtro_engine::{
+    Agent, AgentSpec, Engine, Error, Frame, Observation, StrategyKind, StrategySpec,
+};
 
 fn engine() -> Engine {
     Engine::load(common::fixture("tiny/model.safetensors")).unwrap()
@@ -108,7 +110,10 @@ fn batched_steps_match_single_steps() {
 fn raw_frames_of_any_size_are_preprocessed() {
     let e = engine();
     let mut agent = e
-        .agent(AgentSpec::new("Breakout", StrategySpec::builtin(StrategyKind::Mgdt)))
+        .agent(AgentSpec::new(
+            "Breakout",
+            StrategySpec::builtin(StrategyKind::Mgdt),
+        ))
         .unwrap();
     let rgb = vec![90u8; 250 * 160 * 3];
     agent
@@ -145,7 +150,10 @@ fn raw_frames_of_any_size_are_preprocessed() {
 fn configuration_errors_are_typed_and_clear() {
     let e = engine();
     let err = e
-        .agent(AgentSpec::new("Breakuot", StrategySpec::builtin(StrategyKind::Mgdt)))
+        .agent(AgentSpec::new(
+            "Breakuot",
+            StrategySpec::builtin(StrategyKind::Mgdt),
+        ))
         .unwrap_err();
     assert!(
         err.to_string().contains("Breakout"),

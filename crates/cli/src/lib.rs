@@ -156,8 +156,14 @@ mod tests {
     fn a_folder_lock_is_exclusive_until_dropped() {
         let d = tempfile::tempdir().unwrap();
         let a = FolderLock::acquire(d.path(), "--out x").unwrap();
-        let e = format!("{:#}", FolderLock::acquire(d.path(), "--out x").unwrap_err());
-        assert!(e.contains("another process") && e.contains(LOCK_FILE), "{e}");
+        let e = format!(
+            "{:#}",
+            FolderLock::acquire(d.path(), "--out x").unwrap_err()
+        );
+        assert!(
+            e.contains("another process") && e.contains(LOCK_FILE),
+            "{e}"
+        );
         drop(a);
         FolderLock::acquire(d.path(), "--out x").unwrap();
     }

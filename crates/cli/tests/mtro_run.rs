@@ -592,7 +592,10 @@ fn interrupt_leaves_a_resumable_folder(signal: &str, code: i32) {
         .collect();
     eps.sort_unstable();
     assert_eq!(eps, (0..12).collect::<Vec<_>>());
-    assert!(!out.join("inflight").exists(), "checkpoint removed when done");
+    assert!(
+        !out.join("inflight").exists(),
+        "checkpoint removed when done"
+    );
 }
 
 #[test]
@@ -746,7 +749,12 @@ fn sigkill_and_resume_equal_an_uninterrupted_run() {
         .map(|x| x.to_string())
         .collect();
         a.push(s(&stats).into());
-        a.extend(["--out".into(), s(out).into(), "--trace".into(), s(trace).into()]);
+        a.extend([
+            "--out".into(),
+            s(out).into(),
+            "--trace".into(),
+            s(trace).into(),
+        ]);
         a.extend(TINY.iter().map(|x| x.to_string()));
         a
     };
@@ -758,21 +766,32 @@ fn sigkill_and_resume_equal_an_uninterrupted_run() {
     let (cut, cut_trace) = (d.path().join("cut"), d.path().join("cut.jsonl"));
     let mut a = args(&cut, &cut_trace);
     a.push("--resume".into());
-    // A fixed LCG picks the kill moments (reproducible, spread over the run).
+    // Each process is killed a pseudo-random 0-400 ms after its first
+    // snapshot (a fixed LCG: reproducible; waiting for the snapshot keeps
+    // the test meaningful on a loaded machine, where start-up alone can
+    // take seconds).
+    let ck = cut.join("inflight/checkpoint.bin");
+    let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
     let mut x = 0x5eed_u64;
     let mut kills = 0;
-    for _ in 0..4 {
+    for _ in 0..3 {
         x = x
             .wrapping_mul(6_364_136_223_846_793_005)
             .wrapping_add(1_442_695_040_888_963_407);
-        let wait = Duration::from_millis(300 + (x >> 33) % 900);
+        let extra = Duration::from_millis((x >> 33) % 400);
+        let before = mtime(&ck);
         let mut child = Command::new(env!("CARGO_BIN_EXE_mtro-run"))
             .args(&a)
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
             .unwrap();
-        std::thread::sleep(wait);
+        let t0 = Instant::now();
+        while mtime(&ck) == before && child.try_wait().unwrap().is_none() {
+            assert!(t0.elapsed() < Duration::from_secs(180), "no snapshot");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        std::thread::sleep(extra);
         if child.try_wait().unwrap().is_none() {
             child.kill().unwrap(); // SIGKILL
             kills += 1;
@@ -780,10 +799,6 @@ fn sigkill_and_resume_equal_an_uninterrupted_run() {
         child.wait().unwrap();
     }
     assert!(kills >= 2, "the run ended before it could be killed");
-    assert!(
-        cut.join("inflight/checkpoint.bin").exists(),
-        "a snapshot was written before a kill"
-    );
     ok(&mtro_run(&a.iter().map(String::as_str).collect::<Vec<_>>()));
     assert_eq!(
         outcomes(&cut.join("episodes.jsonl")),

@@ -677,7 +677,7 @@ impl TargetReturnStrategy for BuiltinStrategy {
         if let Some(b) = self.barp.as_mut() {
             b.step = state[2] as usize;
             b.alpha = f64::from_bits(state[3]);
-            b.kl = (state[4] != 0).then(|| f64::from_bits(state[5]));
+            b.kl = (state[4] != 0).then_some(f64::from_bits(state[5]));
             for (p, &bits) in b.p_sum.iter_mut().zip(&state[6..]) {
                 *p = f64::from_bits(bits);
             }

@@ -256,7 +256,9 @@ impl Ale {
         unsafe {
             let st = ale_sys::cloneSystemState(self.ptr);
             if st.is_null() {
-                return Err(RolloutError::Worker("cloneSystemState returned null".into()));
+                return Err(RolloutError::Worker(
+                    "cloneSystemState returned null".into(),
+                ));
             }
             let n = ale_sys::encodeStateLen(st);
             let mut buf = vec![0u8; n.max(0) as usize];

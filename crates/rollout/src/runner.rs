@@ -258,9 +258,9 @@ enum Reply {
 impl Reply {
     fn slot(&self) -> usize {
         match self {
-            Reply::Started { slot, .. } | Reply::Stepped { slot, .. } | Reply::Saved { slot, .. } => {
-                *slot
-            }
+            Reply::Started { slot, .. }
+            | Reply::Stepped { slot, .. }
+            | Reply::Saved { slot, .. } => *slot,
             Reply::Failed(_) => usize::MAX,
         }
     }
@@ -344,7 +344,8 @@ fn start(
         if cfg.record.gif_episodes.contains(&job.episode_index) {
             let (w, h) = (ws.env.ale().width(), ws.env.ale().height());
             ws.rgb = vec![0; w * h * 3];
-            let mut gif = GifRecorder::create(&cfg.record.gif_path(&job), w, h, cfg.env.frame_skip)?;
+            let mut gif =
+                GifRecorder::create(&cfg.record.gif_path(&job), w, h, cfg.env.frame_skip)?;
             ws.env.ale().screen_rgb(&mut ws.rgb)?;
             gif.push_rgb(&ws.rgb)?;
             ws.gif = Some(gif);

@@ -188,8 +188,10 @@ fn agent_errors_and_bad_actions_propagate() {
     )
     .unwrap_err();
     assert!(e.to_string().contains("invalid action 18"), "{e}");
-    let e = run_episodes(&cfg, &mut RandomAgent::new(0), |_, _| Err("disk full".into()))
-        .unwrap_err();
+    let e = run_episodes(&cfg, &mut RandomAgent::new(0), |_, _| {
+        Err("disk full".into())
+    })
+    .unwrap_err();
     assert!(
         matches!(e, RunError::Callback(_)) && e.to_string().contains("disk full"),
         "{e}"

@@ -71,7 +71,11 @@ fn catch_signals(stop: Arc<AtomicBool>, signal: Arc<AtomicI32>) -> anyhow::Resul
             eprintln!(
                 "mtro-run: {} received: stopping after the current step, saving the episodes \
                  in flight (again to exit now)",
-                if sig == libc::SIGTERM { "SIGTERM" } else { "SIGINT" }
+                if sig == libc::SIGTERM {
+                    "SIGTERM"
+                } else {
+                    "SIGINT"
+                }
             );
         })
         .map_err(|e| anyhow::anyhow!("cannot start the signal thread: {e}"))?;

@@ -162,8 +162,7 @@ pub fn plan(args: &RunArgs) -> Result<Plan> {
     let mut existing = episodes::read_log(&log_path)?;
     let prev = settings::read_run_file(&out)?;
     let has_checkpoint = inflight::path(&out).exists();
-    if !args.resume && (existing.complete_len > 0 || existing.partial_tail > 0 || has_checkpoint)
-    {
+    if !args.resume && (existing.complete_len > 0 || existing.partial_tail > 0 || has_checkpoint) {
         bail!(
             "--out {}: the folder already holds {} with {} episodes{}; pass --resume to continue \
              that run (the same flags), or choose another --out",
@@ -370,7 +369,11 @@ pub fn plan(args: &RunArgs) -> Result<Plan> {
         let todo_keys: HashSet<ItemKey> = todo.iter().map(key).collect();
         let mut dropped = 0;
         for (kind, mut snap) in cp.episodes {
-            let k = (snap.game.name.to_string(), kind.name().to_string(), snap.episode_index);
+            let k = (
+                snap.game.name.to_string(),
+                kind.name().to_string(),
+                snap.episode_index,
+            );
             match strategies.iter().position(|&s| s == kind) {
                 Some(tag) if todo_keys.contains(&k) && snapshot_every > 0 => {
                     snap.tag = tag as u32;
@@ -458,8 +461,7 @@ impl StepHook for RunHook {
                      finite entry: e.g. no expert episode reaches a return the model supports); \
                      each such step is marked in the trace and counted in episodes.jsonl \
                      (fallback_steps)",
-                    v.game.name,
-                    self.strategies[v.tag as usize]
+                    v.game.name, self.strategies[v.tag as usize]
                 ),
             );
         }
@@ -531,12 +533,7 @@ pub fn play(args: &RunArgs, plan: &Plan, stop: Arc<AtomicBool>) -> Result<Played
                 ))
             })
     });
-    let mut agent = EvalAgent::with_choice(
-        plan.engine.clone(),
-        choice,
-        args.sampling(),
-        args.seed,
-    );
+    let mut agent = EvalAgent::with_choice(plan.engine.clone(), choice, args.sampling(), args.seed);
     if let Some(t) = &trace {
         let t = t.clone();
         agent = agent.with_trace(Box::new(move |r| {
@@ -1047,7 +1044,6 @@ pub fn write_summary(out: &Path, s: &summary::Summary) -> Result<()> {
     )?;
     write_atomic(&out.join("summary.md"), s.to_markdown().as_bytes())
 }
-
 
 /// `mtro-run report DIR... --out OUT`: merges the shards' episode logs
 /// (identical duplicates once, conflicting ones an error), checks that they

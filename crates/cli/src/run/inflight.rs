@@ -125,7 +125,9 @@ impl Checkpoint {
             return Err(damaged("no MTROCK01 magic"));
         }
         let hl = u32::from_le_bytes(b[8..12].try_into().expect("4 bytes")) as usize;
-        let h = b.get(12..12 + hl).ok_or_else(|| damaged("truncated header"))?;
+        let h = b
+            .get(12..12 + hl)
+            .ok_or_else(|| damaged("truncated header"))?;
         let header: Header =
             serde_json::from_slice(h).map_err(|e| damaged(&format!("bad header ({e})")))?;
         if header.format != FORMAT {

@@ -268,7 +268,8 @@ pub fn time_steps(
         let mut w = Window::new(t)?;
         w.reset(&pool[i % FRAME_POOL])?;
         windows.push(w);
-        let spec = AgentSpec::new(game, StrategySpec::builtin(StrategyKind::Mgdt)).with_seed(seed + i as u64);
+        let spec = AgentSpec::new(game, StrategySpec::builtin(StrategyKind::Mgdt))
+            .with_seed(seed + i as u64);
         states.push(engine.policy_state(&spec)?);
     }
     let mut ms = Vec::with_capacity(steps);

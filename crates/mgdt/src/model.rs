@@ -6,7 +6,12 @@ use std::sync::Arc;
 use candle_core::{Device, Tensor, D};
 pub use mgdt_kernels::Epilogue;
 pub use mgdt_kernels::Precision;
-use mgdt_kernels::{PackedLinear, Pool};
+use mgdt_kernels::{Kernel, PackedLinear, Pool};
+
+/// `w` (`[k, n]`) and `b` packed for `kernel`.
+fn packed_linear(w: &[f32], b: &[f32], k: usize, n: usize, kernel: Kernel) -> Result<PackedLinear> {
+    PackedLinear::with_kernel(w, Some(b), k, n, kernel).map_err(|e| Error::Config(e.to_string()))
+}
 
 use crate::config::Config;
 use crate::error::{Error, Result};
@@ -89,12 +94,12 @@ impl Linear {
         })
     }
 
-    fn pack(&mut self, precision: Precision, pool: &Arc<Pool>) -> Result<()> {
+    fn pack(&mut self, kernel: Kernel, pool: &Arc<Pool>) -> Result<()> {
         let (k, n) = self.w()?.dims2()?;
         let w: Vec<f32> = self.w()?.flatten_all()?.to_vec1()?;
         let b: Vec<f32> = self.b.to_vec1()?;
         self.packed = Some(Packed {
-            linear: Arc::new(PackedLinear::new(&w, Some(&b), k, n, precision)),
+            linear: Arc::new(packed_linear(&w, &b, k, n, kernel)?),
             pool: pool.clone(),
         });
         self.w = None;
@@ -274,9 +279,9 @@ impl Attention {
             .contiguous()?)
     }
 
-    fn pack(&mut self, precision: Precision, pool: &Arc<Pool>) -> Result<()> {
-        self.query.pack(precision, pool)?;
-        self.linear.pack(precision, pool)?;
+    fn pack(&mut self, kernel: Kernel, pool: &Arc<Pool>) -> Result<()> {
+        self.query.pack(kernel, pool)?;
+        self.linear.pack(kernel, pool)?;
         let (k, n) = self.key.w()?.dims2()?;
         let (wk, wv): (Vec<f32>, Vec<f32>) = (
             self.key.w()?.flatten_all()?.to_vec1()?,
@@ -290,7 +295,7 @@ impl Attention {
         let mut b: Vec<f32> = self.key.b.to_vec1()?;
         b.extend(self.value.b.to_vec1::<f32>()?);
         self.kv = Some(Packed {
-            linear: Arc::new(PackedLinear::new(&w, Some(&b), k, 2 * n, precision)),
+            linear: Arc::new(packed_linear(&w, &b, k, 2 * n, kernel)?),
             pool: pool.clone(),
         });
         // The fused layer replaces both.
@@ -549,8 +554,23 @@ impl MultiGameDecisionTransformer {
     /// Builds the model with its weight matmuls on `backend`; packing happens
     /// here, once.
     pub fn with_backend(weights: &Weights, backend: MatmulBackend) -> Result<Self> {
+        match backend {
+            MatmulBackend::Candle => Self::build(weights),
+            MatmulBackend::Packed { precision, threads } => Self::with_kernel(
+                weights,
+                mgdt_kernels::cpu_features().kernel_for(precision),
+                threads,
+            ),
+        }
+    }
+
+    /// Builds the model with every weight matmul packed for `kernel` (tests
+    /// and benchmarks that pin one kernel; [`Self::with_backend`] picks the
+    /// CPU's best).
+    pub fn with_kernel(weights: &Weights, kernel: Kernel, threads: usize) -> Result<Self> {
         let mut model = Self::build(weights)?;
-        if let MatmulBackend::Packed { precision, threads } = backend {
+        let precision = kernel.precision();
+        {
             let ks = model.config.key_size;
             if ks > crate::ops::MAX_KS {
                 return Err(Error::Config(format!(
@@ -564,20 +584,20 @@ impl MultiGameDecisionTransformer {
             }
             .map_err(|e| Error::Config(format!("cannot start the matmul worker threads: {e}")))?;
             let pool = Arc::new(pool);
-            model.embed.image_emb.pack(precision, &pool)?;
+            model.embed.image_emb.pack(kernel, &pool)?;
             for block in &mut model.blocks {
-                block.attn.pack(precision, &pool)?;
-                block.mlp.linear.pack(precision, &pool)?;
-                block.mlp.linear_1.pack(precision, &pool)?;
+                block.attn.pack(kernel, &pool)?;
+                block.mlp.linear.pack(kernel, &pool)?;
+                block.mlp.linear_1.pack(kernel, &pool)?;
             }
             model.pool = Some(pool.clone());
-            model.ret_linear.pack(precision, &pool)?;
-            model.act_linear.pack(precision, &pool)?;
+            model.ret_linear.pack(kernel, &pool)?;
+            model.act_linear.pack(kernel, &pool)?;
             if let Some(r) = &mut model.rew_linear {
-                r.pack(precision, &pool)?;
+                r.pack(kernel, &pool)?;
             }
+            model.backend = MatmulBackend::Packed { precision, threads };
         }
-        model.backend = backend;
         Ok(model)
     }
 

@@ -147,7 +147,7 @@ pub struct PolicyState {
     pub(crate) step: u64,
     /// The model's first pass over the frame the next step's window starts
     /// with, computed during this step's second pass, keyed by that frame.
-    pub(crate) next_first: Option<(Vec<u8>, mgdt::FirstPass)>,
+    pub(crate) next_first: Option<(Vec<u8>, mgdt_packed::FirstPass)>,
 }
 
 impl PolicyState {

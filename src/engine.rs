@@ -4,6 +4,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use mgdt::{Config, Inputs, MatmulBackend, MultiGameDecisionTransformer, Weights};
+use mgdt_packed::{FirstPass, Kernel, PackedModel};
 use rollout::games::{self, Game};
 use rollout::preprocess::Preprocessor;
 use rollout::window::Window;
@@ -15,7 +16,14 @@ use crate::error::{Error, Result};
 /// `Arc`; `Send + Sync`).
 #[derive(Clone)]
 pub struct Engine {
-    model: Arc<MultiGameDecisionTransformer>,
+    model: Arc<Model>,
+}
+
+/// The model an engine runs: the packed engine, or the candle reference,
+/// on which each policy pass is a full forward pass read at the rows it needs.
+enum Model {
+    Reference(MultiGameDecisionTransformer),
+    Packed(PackedModel),
 }
 
 impl std::fmt::Debug for Engine {
@@ -59,10 +67,14 @@ impl Engine {
                 c.image_height, c.image_width, c.image_channels
             )));
         }
+        let model = match backend {
+            MatmulBackend::Candle => Model::Reference(MultiGameDecisionTransformer::new(weights)?),
+            MatmulBackend::Packed { precision, threads } => {
+                Model::Packed(PackedModel::new(weights, precision, threads)?)
+            }
+        };
         Ok(Self {
-            model: Arc::new(MultiGameDecisionTransformer::with_backend(
-                weights, backend,
-            )?),
+            model: Arc::new(model),
         })
     }
 
@@ -74,12 +86,24 @@ impl Engine {
 
     /// The model's config.
     pub fn config(&self) -> &Config {
-        self.model.config()
+        match &*self.model {
+            Model::Reference(m) => m.config(),
+            Model::Packed(m) => m.config(),
+        }
     }
 
-    /// The low-level model (tensors in, tensors out).
-    pub fn model(&self) -> &MultiGameDecisionTransformer {
-        &self.model
+    /// The packed model (tensors in, tensors out), unless the engine runs
+    /// on the candle reference.
+    pub fn packed(&self) -> Option<&PackedModel> {
+        match &*self.model {
+            Model::Packed(m) => Some(m),
+            Model::Reference(_) => None,
+        }
+    }
+
+    /// The kernel the weight matmuls run on (`None` on the candle reference).
+    pub fn kernel(&self) -> Option<Kernel> {
+        self.packed().map(PackedModel::kernel)
     }
 
     /// The return grid of the model (`return_min`, `num_returns`).
@@ -95,7 +119,9 @@ impl Engine {
         Ok(games::lookup(name)?)
     }
 
-    /// A fresh policy state for `spec` (what [`Agent`] and the rollout agent hold).
+    /// A fresh policy state for `spec` (what [`Agent`] and the rollout agent
+    /// hold; with [`Self::decide`], for loops that keep their own windows,
+    /// such as `mgdt-bench`'s timed steps).
     pub fn policy_state(&self, spec: &AgentSpec) -> Result<PolicyState> {
         let game = self.game(&spec.game)?;
         let strategy = spec.strategy.build(game, self.return_grid())?;
@@ -146,7 +172,8 @@ impl Engine {
     /// per pass: the return logits of timestep 0 (all returns zero), a target
     /// return from each state's strategy, then the last timestep's action
     /// logits with that return in timestep 0, and the top-percentile action
-    /// draw. `states[i]` belongs to `windows[i]`.
+    /// draw. `states[i]` belongs to `windows[i]`. [`Self::step_batch`] is
+    /// this plus the agents' preprocessing; `mgdt-bench` times this call.
     pub fn decide(
         &self,
         windows: &[&Window],
@@ -174,40 +201,16 @@ impl Engine {
             actions.extend(w.actions().iter().map(|&a| i32::from(a)));
             rewards.extend_from_slice(w.rewards());
         }
-        // Pass 1: reuse what the previous step computed for this window's
-        // first frame where it can; run the rest in one call.
-        let cached: Vec<Option<mgdt::FirstPass>> = windows
-            .iter()
-            .zip(states.iter_mut())
-            .map(|(w, s)| match s.next_first.take() {
-                Some((frame, fp)) if frame.as_slice() == w.frame(0) => Some(fp),
-                _ => None,
-            })
-            .collect();
-        let missing: Vec<usize> = (0..b).filter(|&i| cached[i].is_none()).collect();
-        let mut fresh = if missing.is_empty() {
-            Vec::new()
-        } else {
-            let frames: Vec<u8> = missing
-                .iter()
-                .flat_map(|&i| windows[i].frame(0).iter().copied())
-                .collect();
-            self.model.first_pass(missing.len(), &frames)?.split()?
-        }
-        .into_iter();
-        let per_window: Vec<mgdt::FirstPass> = cached
-            .into_iter()
-            .map(|c| c.or_else(|| fresh.next()))
-            .collect::<Option<_>>()
-            .ok_or_else(|| Error::Usage("first pass count mismatch".into()))?;
-        let first = mgdt::FirstPass::concat(&per_window.iter().collect::<Vec<_>>())?;
-        // `first` now shares every window's keys and values: once it is
-        // recycled after pass 2 they are the model's to reuse.
-        drop(per_window);
-        let return_logits: Vec<Vec<f32>> =
-            first.return_logits.to_vec2().map_err(mgdt::Error::from)?;
-
         let mut returns = vec![0i32; b * t];
+        let zero = Inputs {
+            batch: b,
+            observations: &observations,
+            returns: &returns,
+            actions: &actions,
+            rewards: &rewards,
+        };
+        let (return_logits, first) = self.pass_one(windows, states, &zero)?;
+
         let mut targets = Vec::with_capacity(b);
         for (i, state) in states.iter_mut().enumerate() {
             state.step += 1;
@@ -227,25 +230,7 @@ impl Engine {
             actions: &actions,
             rewards: &rewards,
         };
-        // Pass 2, fused with the next step's pass 1 over timestep 1's frame
-        // (the next window's timestep 0): the weights stream once per step.
-        let action_logits = if t > 1 {
-            let next_frames: Vec<u8> = windows
-                .iter()
-                .flat_map(|w| w.frame(1).iter().copied())
-                .collect();
-            let (logits, next) =
-                self.model
-                    .second_pass_and_next_first(&inputs, &first, &next_frames)?;
-            for ((w, s), fp) in windows.iter().zip(states.iter_mut()).zip(next.split()?) {
-                s.next_first = Some((w.frame(1).to_vec(), fp));
-            }
-            logits
-        } else {
-            self.model.second_pass(&inputs, &first)?
-        };
-        let action_logits: Vec<Vec<f32>> = action_logits.to_vec2().map_err(mgdt::Error::from)?;
-        self.model.recycle(first);
+        let action_logits = self.pass_two(windows, states, &inputs, first)?;
 
         let mut out = Vec::with_capacity(b);
         for (i, ((target, target_return), logits)) in
@@ -268,4 +253,105 @@ impl Engine {
         }
         Ok(out)
     }
+
+    /// Pass 1 over windows whose returns are all zero (`x`): per window the
+    /// return logits of timestep 0 and, on the packed engine, the first pass
+    /// the second reuses.
+    fn pass_one(
+        &self,
+        windows: &[&Window],
+        states: &mut [&mut PolicyState],
+        x: &Inputs<'_>,
+    ) -> Result<(Vec<Vec<f32>>, Option<FirstPass>)> {
+        let m = match &*self.model {
+            Model::Reference(m) => {
+                return Ok((timestep_rows(&m.forward(x)?.return_logits, 0)?, None));
+            }
+            Model::Packed(m) => m,
+        };
+        // Reuse what the previous step computed for this window's first
+        // frame where it can; run the rest in one call.
+        let cached: Vec<Option<FirstPass>> = windows
+            .iter()
+            .zip(states.iter_mut())
+            .map(|(w, s)| match s.next_first.take() {
+                Some((frame, fp)) if frame.as_slice() == w.frame(0) => Some(fp),
+                _ => None,
+            })
+            .collect();
+        let missing: Vec<usize> = (0..windows.len())
+            .filter(|&i| cached[i].is_none())
+            .collect();
+        let mut fresh = if missing.is_empty() {
+            Vec::new()
+        } else {
+            let frames: Vec<u8> = missing
+                .iter()
+                .flat_map(|&i| windows[i].frame(0).iter().copied())
+                .collect();
+            m.first_pass(missing.len(), &frames)?.split()?
+        }
+        .into_iter();
+        let per_window: Vec<FirstPass> = cached
+            .into_iter()
+            .map(|c| c.or_else(|| fresh.next()))
+            .collect::<Option<_>>()
+            .ok_or_else(|| Error::Runtime("first pass count mismatch".into()))?;
+        let first = FirstPass::concat(&per_window.iter().collect::<Vec<_>>())?;
+        // `first` now shares every window's keys and values: once it is
+        // recycled after pass 2 they are the model's to reuse.
+        drop(per_window);
+        let logits = first.return_logits.to_vec2().map_err(mgdt::Error::from)?;
+        Ok((logits, Some(first)))
+    }
+
+    /// Pass 2 over windows with the target returns in (`x`): per window the
+    /// last timestep's action logits. On the packed engine it is fused with
+    /// the next step's pass 1 over timestep 1's frame (the next window's
+    /// timestep 0), so the weights stream once per step.
+    fn pass_two(
+        &self,
+        windows: &[&Window],
+        states: &mut [&mut PolicyState],
+        x: &Inputs<'_>,
+        first: Option<FirstPass>,
+    ) -> Result<Vec<Vec<f32>>> {
+        let t = self.config().window;
+        let (m, first) = match (&*self.model, first) {
+            (Model::Reference(m), _) => {
+                return timestep_rows(&m.forward(x)?.action_logits, t - 1);
+            }
+            (Model::Packed(m), Some(first)) => (m, first),
+            (Model::Packed(_), None) => {
+                return Err(Error::Runtime(
+                    "the packed engine's pass 2 needs pass 1".into(),
+                ))
+            }
+        };
+        let action_logits = if t > 1 {
+            let next_frames: Vec<u8> = windows
+                .iter()
+                .flat_map(|w| w.frame(1).iter().copied())
+                .collect();
+            let (logits, next) = m.second_pass_and_next_first(x, &first, &next_frames)?;
+            for ((w, s), fp) in windows.iter().zip(states.iter_mut()).zip(next.split()?) {
+                s.next_first = Some((w.frame(1).to_vec(), fp));
+            }
+            logits
+        } else {
+            m.second_pass(x, &first)?
+        };
+        let action_logits = action_logits.to_vec2().map_err(mgdt::Error::from)?;
+        m.recycle(first);
+        Ok(action_logits)
+    }
+}
+
+/// Timestep `ts` of `[B, T, n]` logits, one row per window.
+fn timestep_rows(logits: &candle_core::Tensor, ts: usize) -> Result<Vec<Vec<f32>>> {
+    let rows = logits
+        .narrow(1, ts, 1)
+        .and_then(|l| l.squeeze(1))
+        .and_then(|l| l.to_vec2());
+    Ok(rows.map_err(mgdt::Error::from)?)
 }

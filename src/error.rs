@@ -36,6 +36,10 @@ pub enum Error {
     /// An API call out of order or with mismatched lengths.
     #[error("{0}")]
     Usage(String),
+    /// Running a step failed inside the engine (a broken invariant, not
+    /// the caller's input).
+    #[error("engine failure: {0}")]
+    Runtime(String),
 }
 
 /// Result alias of the engine.

@@ -5,7 +5,9 @@
 //!
 //! - [`rollout`]: the ALE emulator, dopamine's preprocessing, the 4-step window
 //!   and the batched episode loop;
-//! - [`mgdt`]: the Multi-Game Decision Transformer (candle);
+//! - [`mgdt`]: the Multi-Game Decision Transformer (the candle reference,
+//!   config, weights, token layout), and [`mgdt_packed`], the same model on
+//!   the packed kernels that [`Engine`] runs by default;
 //! - [`mtro`]: the target-return strategies (MGDT's expert prior, MTRO = DERD +
 //!   BARP, the ablations) and the offline statistics;
 //! - this crate: [`Engine`] (the model, loaded once, shared) hands out
@@ -44,5 +46,6 @@ pub use error::{Error, Result};
 pub use eval::EvalAgent;
 
 pub use mgdt;
+pub use mgdt_packed;
 pub use mtro;
 pub use rollout;

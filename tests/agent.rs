@@ -192,7 +192,11 @@ fn return_logits_reused_from_the_previous_step_are_the_window_first_frames() {
         let f = frame(40 + step);
         agent.step(obs(&f, 0.0)).unwrap();
         let d = agent.last_decision().unwrap();
-        let fresh = e.model().first_pass(1, agent.window().frame(0)).unwrap();
+        let fresh = e
+            .packed()
+            .expect("the default engine is packed")
+            .first_pass(1, agent.window().frame(0))
+            .unwrap();
         let want: Vec<f32> = fresh
             .return_logits
             .flatten_all()

@@ -17,7 +17,8 @@
 
 mod common;
 
-use mgdt::{Inputs, MatmulBackend, MultiGameDecisionTransformer, Precision, Weights};
+use mgdt::{Inputs, Weights};
+use mtro_engine::mgdt_packed::{PackedModel, Precision};
 
 const KL_BOUND: f64 = 1e-3;
 
@@ -56,8 +57,8 @@ fn action_dist(x: &[f32]) -> Vec<f64> {
 /// A fixture's model in exact and in fast mode, and its cases' inputs
 /// (observations, returns, actions, rewards) with the batch size.
 struct Fixture {
-    exact: MultiGameDecisionTransformer,
-    fast: MultiGameDecisionTransformer,
+    exact: PackedModel,
+    fast: PackedModel,
     batch: usize,
     obs: Vec<u8>,
     ret: Vec<i32>,
@@ -69,15 +70,8 @@ impl Fixture {
     fn load(name: &str) -> Fixture {
         let dir = common::fixture(name);
         let w = Weights::load(dir.join("model.safetensors")).unwrap();
-        let exact = MultiGameDecisionTransformer::with_backend(&w, MatmulBackend::exact()).unwrap();
-        let fast = MultiGameDecisionTransformer::with_backend(
-            &w,
-            MatmulBackend::Packed {
-                precision: Precision::Bf16,
-                threads: 0,
-            },
-        )
-        .unwrap();
+        let exact = PackedModel::new(&w, Precision::F32, 0).unwrap();
+        let fast = PackedModel::new(&w, Precision::Bf16, 0).unwrap();
         let cases = common::read(&dir.join("cases.safetensors"));
         Fixture {
             exact,

@@ -9,12 +9,43 @@
 mod common;
 
 use common::{fixture, max_abs_diff, read};
-use mgdt::{Inputs, MatmulBackend, MultiGameDecisionTransformer, Precision, Weights};
+use mgdt::{Inputs, MatmulBackend, MultiGameDecisionTransformer, Outputs, Precision, Weights};
+use mtro_engine::mgdt_packed::{FirstPass, PackedModel};
 
 const TOLERANCE: f32 = 1e-4;
 
+/// The candle reference or the packed engine.
+enum Model {
+    Reference(MultiGameDecisionTransformer),
+    Packed(PackedModel),
+}
+
+impl Model {
+    fn config(&self) -> &mgdt::Config {
+        match self {
+            Model::Reference(m) => m.config(),
+            Model::Packed(m) => m.config(),
+        }
+    }
+
+    fn forward(&self, x: &Inputs<'_>) -> mgdt::Result<Outputs> {
+        match self {
+            Model::Reference(m) => m.forward(x),
+            Model::Packed(m) => m.forward(x),
+        }
+    }
+
+    /// The packed engine (the policy passes exist only there).
+    fn packed(&self) -> &PackedModel {
+        match self {
+            Model::Packed(m) => m,
+            Model::Reference(_) => panic!("the policy passes run on the packed engine"),
+        }
+    }
+}
+
 struct Case {
-    model: MultiGameDecisionTransformer,
+    model: Model,
     batch: usize,
     observations: Vec<u8>,
     returns: Vec<i32>,
@@ -23,19 +54,26 @@ struct Case {
     expected: std::collections::HashMap<String, common::Array>,
 }
 
-/// Both exact backends: candle's matmul and the packed f32 kernels.
-const EXACT: [MatmulBackend; 2] = [
-    MatmulBackend::Candle,
-    MatmulBackend::Packed {
-        precision: Precision::F32,
-        threads: 0,
-    },
-];
+/// The exact packed engine.
+const PACKED: MatmulBackend = MatmulBackend::Packed {
+    precision: Precision::F32,
+    threads: 0,
+};
+
+/// Both exact backends: the candle reference and the packed f32 kernels.
+const EXACT: [MatmulBackend; 2] = [MatmulBackend::Candle, PACKED];
 
 fn load(name: &str, backend: MatmulBackend) -> Case {
     let dir = fixture(name);
     let weights = Weights::load(dir.join("model.safetensors")).expect("fixture weights load");
-    let model = MultiGameDecisionTransformer::with_backend(&weights, backend).unwrap();
+    let model = match backend {
+        MatmulBackend::Candle => {
+            Model::Reference(MultiGameDecisionTransformer::new(&weights).unwrap())
+        }
+        MatmulBackend::Packed { precision, threads } => {
+            Model::Packed(PackedModel::new(&weights, precision, threads).unwrap())
+        }
+    };
     let cases = read(&dir.join("cases.safetensors"));
     let obs = &cases["observations"];
     Case {
@@ -127,18 +165,16 @@ fn full_forward_matches_reference_other_shapes() {
 }
 
 /// The two passes of an agent step read the same numbers as the reference's
-/// full forward: timestep 0's return logits and the last timestep's action logits.
+/// full forward: timestep 0's return logits and the last timestep's action
+/// logits. (They exist on the packed engine only: on candle the engine runs
+/// the full forward, checked above.)
 fn check_policy_passes(name: &str) {
-    for backend in EXACT {
-        check_policy_passes_on(name, backend);
-    }
-}
-
-fn check_policy_passes_on(name: &str, backend: MatmulBackend) {
+    let backend = PACKED;
     let case = load(name, backend);
+    let model = case.model.packed();
     let c = case.model.config().clone();
     let (b, t) = (case.batch, c.window);
-    let first = case.model.first_pass(b, &case.frames_at(0)).unwrap();
+    let first = model.first_pass(b, &case.frames_at(0)).unwrap();
     let want_ret = case.expected["return_logits"].f32();
     let r = c.num_returns;
     let want_ret0: Vec<f32> = (0..b)
@@ -150,7 +186,7 @@ fn check_policy_passes_on(name: &str, backend: MatmulBackend) {
         "{name} {backend:?}: first pass return logits error {err}"
     );
 
-    let act = case.model.second_pass(&case.inputs(), &first).unwrap();
+    let act = model.second_pass(&case.inputs(), &first).unwrap();
     let err = max_abs_diff(&flat(&act), &case.expected_last_actions());
     assert!(
         err <= TOLERANCE,
@@ -172,19 +208,19 @@ fn policy_passes_match_reference_other_shapes() {
 /// reference's action logits and, for the next window's timestep-0 frame,
 /// the reference's return logits; split + concat of cached passes changes nothing.
 fn check_fused_pass(name: &str) {
-    for backend in EXACT {
+    for backend in [PACKED] {
         let case = load(name, backend);
-        let c = case.model.config().clone();
+        let model = case.model.packed();
+        let c = model.config().clone();
         let b = case.batch;
-        let first = case.model.first_pass(b, &case.frames_at(0)).unwrap();
+        let first = model.first_pass(b, &case.frames_at(0)).unwrap();
         // Through the per-window cache path: split, then join in reverse and back.
         let parts = first.split().unwrap();
-        let rev: Vec<&mgdt::FirstPass> = parts.iter().rev().collect();
-        let again = mgdt::FirstPass::concat(&rev).unwrap().split().unwrap();
-        let joined: Vec<&mgdt::FirstPass> = again.iter().rev().collect();
-        let first = mgdt::FirstPass::concat(&joined).unwrap();
-        let (act, next) = case
-            .model
+        let rev: Vec<&FirstPass> = parts.iter().rev().collect();
+        let again = FirstPass::concat(&rev).unwrap().split().unwrap();
+        let joined: Vec<&FirstPass> = again.iter().rev().collect();
+        let first = FirstPass::concat(&joined).unwrap();
+        let (act, next) = model
             .second_pass_and_next_first(&case.inputs(), &first, &case.frames_at(1))
             .unwrap();
         let r = c.num_returns;
@@ -196,7 +232,7 @@ fn check_fused_pass(name: &str) {
         // The return logits of timestep 1's frame as if it were a window's first frame:
         // the reference's return logits at timestep 0 depend on that frame alone, so
         // compare against a separate first pass (itself checked against the reference above).
-        let separate = case.model.first_pass(b, &case.frames_at(1)).unwrap();
+        let separate = model.first_pass(b, &case.frames_at(1)).unwrap();
         let err = max_abs_diff(&flat(&next.return_logits), &flat(&separate.return_logits));
         assert!(
             err <= 1e-5,
@@ -216,17 +252,17 @@ fn fused_pass_matches_reference_other_shapes() {
     check_fused_pass("tiny-alt");
 }
 
-/// A first pass over other windows than the second pass's is a clear error on
-/// every backend, not a panic or a silent mix of windows.
+/// A first pass over other windows than the second pass's is a clear error,
+/// not a panic or a silent mix of windows.
 #[test]
 fn second_pass_rejects_a_first_pass_of_another_batch() {
-    for backend in EXACT {
+    for backend in [PACKED] {
         let case = load("tiny", backend);
+        let model = case.model.packed();
         let b = case.batch;
-        let first = case.model.first_pass(b, &case.frames_at(0)).unwrap();
+        let first = model.first_pass(b, &case.frames_at(0)).unwrap();
         let one = first.split().unwrap().remove(0);
-        let err = case
-            .model
+        let err = model
             .second_pass(&case.inputs(), &one)
             .expect_err("a 1-window first pass for a multi-window second pass");
         let msg = err.to_string();

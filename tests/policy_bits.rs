@@ -24,8 +24,9 @@ mod common;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use mgdt::{Inputs, MultiGameDecisionTransformer, Weights};
+use mgdt::{Inputs, Weights};
 use mgdt_kernels::{cpu_features, Kernel};
+use mtro_engine::mgdt_packed::PackedModel;
 
 /// The instruction set of the element-wise and attention code on this CPU.
 fn ops_isa() -> &'static str {
@@ -102,7 +103,7 @@ fn bits(t: &candle_core::Tensor) -> Vec<u32> {
 fn outputs(fixture: &str, kernel: Kernel) -> Vec<((usize, String), Vec<u32>)> {
     let dir = common::fixture(fixture);
     let weights = Weights::load(dir.join("model.safetensors")).unwrap();
-    let model = MultiGameDecisionTransformer::with_kernel(&weights, kernel, 2).unwrap();
+    let model = PackedModel::with_kernel(&weights, kernel, 2).unwrap();
     let c = model.config().clone();
     let cases = common::read(&dir.join("cases.safetensors"));
     let (obs, ret, act, rew) = (

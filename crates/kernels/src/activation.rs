@@ -38,14 +38,7 @@ const P7: f32 = 1.0 / 5040.0;
 
 /// `exp(z)` for `z <= 0`, accurate to a few ulp, vectorisable; `z` below
 /// -87 gives exactly 0 (so masked attention logits weigh nothing, as with
-/// libm's `exp`). Shared by the GELU here and the model's softmax.
-///
-/// ```
-/// use mgdt_kernels::exp_nonpositive;
-/// assert_eq!(exp_nonpositive(0.0), 1.0);
-/// assert!((exp_nonpositive(-1.0) - (-1.0f32).exp()).abs() < 1e-7);
-/// assert_eq!(exp_nonpositive(-1e30), 0.0);
-/// ```
+/// libm's `exp`). Shared by the GELU here and the attention's softmax.
 #[inline(always)]
 pub fn exp_nonpositive(z: f32) -> f32 {
     let tiny = z < EXP_MIN;

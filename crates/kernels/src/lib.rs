@@ -12,8 +12,10 @@
 //!   model never re-reads a matmul's output.
 //! - [`gelu_tanh`], [`gelu_tanh_inplace`]: the model's tanh GELU, the same
 //!   bits on every path.
-//! - [`tiles`]: small bf16 products on AMX for operands packed per call
-//!   (fast mode's attention).
+//! - [`LayerNorm`]: the model's LayerNorm on plain rows (one pass per row).
+//! - [`attention`]: masked multi-head attention over a cached prefix of
+//!   keys and values plus a segment's own rows ([`AttentionJob`],
+//!   [`AttentionMask`]); in fast mode on AMX its products run on bf16 tiles.
 //! - [`Pool`]: the persistent worker threads the kernels run on.
 //! - [`cpu_features`]: what the CPU offers and which [`Kernel`] each
 //!   [`Precision`] uses; every choice is made at run time.
@@ -43,23 +45,29 @@
 
 mod activation;
 mod amx;
+mod attention;
 mod avx2;
 mod avx512;
 mod bf16;
 mod cpu;
+mod norm;
 mod pool;
 mod portable;
 mod scratch;
 #[cfg(target_arch = "x86_64")]
-pub mod simd;
-pub mod tiles;
+mod simd;
+// Fast mode's attention on AMX, an x86-only path.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+mod tiles;
 mod util;
 
 use std::fmt;
 
-pub use activation::{exp_nonpositive, gelu_tanh, gelu_tanh_inplace};
+pub use activation::{gelu_tanh, gelu_tanh_inplace};
+pub use attention::{attention, AttentionJob, AttentionMask, HeadRows, MAX_KEY_SIZE};
 pub use bf16::{bf16_bits_to_f32, f32_to_bf16_bits, round_to_bf16};
 pub use cpu::{cpu_features, CpuFeatures};
+pub use norm::LayerNorm;
 pub use pool::Pool;
 
 #[cfg(target_arch = "x86_64")]

@@ -15,21 +15,6 @@
 //!
 //! Every function needs [`available`] (AMX-BF16 with the OS's tile
 //! permission, and AVX-512F for the packing) and panics without it.
-//!
-//! ```
-//! use mgdt_kernels::tiles;
-//! if tiles::available() {
-//!     // [1 2; 3 4] x [5 6; 7 8]
-//!     let (a_rows, b_rows) = ([[1.0f32, 2.0], [3.0, 4.0]], [[5.0f32, 6.0], [7.0, 8.0]]);
-//!     let mut a = vec![0u16; tiles::a_len(2, 2)];
-//!     let mut b = vec![0u16; tiles::b_len(2, 2)];
-//!     tiles::pack_a(2, 2, |i| &a_rows[i][..], &mut a);
-//!     tiles::pack_b_rows(2, 2, |i| &b_rows[i][..], &mut b);
-//!     let mut c = vec![0.0f32; 16 * 16];
-//!     tiles::matmul(&a, &b, [1, 1, 1], &mut c, 16);
-//!     assert_eq!([c[0], c[1], c[16], c[17]], [19.0, 22.0, 43.0, 50.0]);
-//! }
-//! ```
 
 use crate::cpu_features;
 

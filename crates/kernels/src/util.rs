@@ -54,3 +54,46 @@ pub(crate) fn pack_panels(
     }
     packed
 }
+
+/// Which instantiation of the element-wise and attention loops this CPU
+/// runs (see `norm` and `attention`).
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+pub(crate) enum Isa {
+    /// AVX-512F and FMA: the hand-vectorised attention helpers too.
+    Avx512,
+    /// AVX2 and FMA (x86-64 CPUs without AVX-512): the portable loops,
+    /// auto-vectorised on 8 lanes, multiply-adds fused.
+    Avx2,
+    /// Anything else: the portable loops, unfused.
+    Portable,
+}
+
+impl Isa {
+    pub(crate) fn get() -> Isa {
+        let f = crate::cpu_features();
+        if f.avx512f && f.avx2_fma {
+            Isa::Avx512
+        } else if f.avx2_fma {
+            Isa::Avx2
+        } else {
+            Isa::Portable
+        }
+    }
+}
+
+/// `a + b * c`, fused where the build has FMA.
+#[inline(always)]
+pub(crate) fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        b.mul_add(c, a)
+    } else {
+        a + b * c
+    }
+}
+
+/// Grows `v` to at least `n` values (never shrinks: buffers are reused).
+pub(crate) fn grow<T: Clone + Default>(v: &mut Vec<T>, n: usize) {
+    if v.len() < n {
+        v.resize(n, T::default());
+    }
+}

@@ -37,6 +37,11 @@ pub enum Error {
     /// The config itself is inconsistent (e.g. d_model not divisible by the number of heads).
     #[error("invalid model config: {0}")]
     Config(String),
+    /// Running the model failed: worker threads that cannot start, a kernel
+    /// this CPU lacks, a pass that panicked, or a first pass that does not
+    /// belong to the second.
+    #[error("model run failed: {0}")]
+    Runtime(String),
     /// A tensor the config requires is absent.
     #[error("missing tensor `{name}` (expected shape {expected:?})")]
     MissingTensor {

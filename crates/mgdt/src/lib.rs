@@ -8,11 +8,15 @@
 //! - [`Config`]: the hyper-parameters, read from the weights file's metadata.
 //! - [`Weights`]: a checked safetensors file (names as in the official
 //!   checkpoint; written by `tools/convert_checkpoint.py`), or random weights.
-//! - [`MultiGameDecisionTransformer`]: the forward pass, one struct per block
-//!   ([`Embeddings`], [`Block`] = [`LayerNorm`] + [`Attention`] + [`Mlp`]).
+//! - [`TokenLayout`]: the token slots of a window, the attention mask and
+//!   where the heads read.
+//! - [`MultiGameDecisionTransformer`]: the reference forward pass on candle,
+//!   one struct per Haiku module ([`Embeddings`], [`Block`] = [`LayerNorm`] +
+//!   [`Attention`] + [`Mlp`], [`Linear`]).
 //!
-//! f32 is the exact mode: the parity tests hold it to the NumPy reference
-//! in `tools/reference/` within 1e-4.
+//! The engine's fast path, on packed kernels, is the crate `mgdt-packed`;
+//! [`MatmulBackend`] names the choice. f32 is the exact mode: the parity
+//! tests hold both to the NumPy reference in `tools/reference/` within 1e-4.
 //!
 //! ```
 //! use mgdt::{Config, Weights, MultiGameDecisionTransformer};
@@ -22,19 +26,19 @@
 //! # Ok::<(), mgdt::Error>(())
 //! ```
 
+pub mod backend;
 pub mod config;
 pub mod error;
+pub mod layout;
 pub mod model;
-mod ops;
-pub mod policy;
-mod sliced;
 pub mod weights;
 
+pub use backend::{MatmulBackend, Precision};
 pub use config::Config;
 pub use error::{Error, Result};
+pub use layout::{Token, TokenLayout};
 pub use model::{
-    Attention, Block, Embeddings, Inputs, LayerNorm, Linear, MatmulBackend, Mlp,
-    MultiGameDecisionTransformer, Outputs, Precision,
+    Attention, Block, Embeddings, Inputs, LayerNorm, Linear, Mlp, MultiGameDecisionTransformer,
+    Outputs,
 };
-pub use policy::{FirstPass, PrefixCache};
 pub use weights::Weights;

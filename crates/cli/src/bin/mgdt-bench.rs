@@ -23,6 +23,7 @@ use anyhow::{bail, Context, Result};
 use clap::{ArgGroup, Parser, ValueEnum};
 use measure::{Mode, StepFlops};
 use mgdt::{Config, Weights};
+use mtro_engine::mgdt_packed::{PackedModel, Precision};
 use mtro_engine::Engine;
 use serde_json::{json, Value};
 
@@ -274,11 +275,11 @@ fn run(args: Args) -> Result<()> {
     let flops = StepFlops::for_config(&c);
     let accuracy = if args.accuracy > 0 {
         let weights = source.load(args.seed)?;
-        let model = |mode: Mode| {
-            mgdt::MultiGameDecisionTransformer::with_backend(&weights, mode.backend(args.threads))
-                .with_context(|| format!("building the {} model for --accuracy", mode.name()))
+        let model = |precision: Precision| {
+            PackedModel::new(&weights, precision, args.threads)
+                .with_context(|| format!("building the {precision} model for --accuracy"))
         };
-        let (exact, fast) = (model(Mode::Exact)?, model(Mode::Fast)?);
+        let (exact, fast) = (model(Precision::F32)?, model(Precision::Bf16)?);
         drop(weights);
         let a = measure::accuracy(&exact, &fast, args.accuracy, args.seed).context("--accuracy")?;
         Some(a)

@@ -9,6 +9,7 @@
 use std::time::Instant;
 
 use mgdt::{Config, MatmulBackend, Precision};
+use mtro_engine::mgdt_packed::PackedModel;
 use mtro_engine::rollout::window::Window;
 use mtro_engine::{AgentSpec, Engine, PolicyState, StrategySpec};
 use rand::{Rng, SeedableRng};
@@ -80,7 +81,7 @@ impl Mode {
 /// - the head on that row: `2 d outputs`.
 ///
 /// Pass 1 runs the first timestep's `P` patch rows (`p = 0`, `e = P`); pass 2
-/// runs `mgdt::policy::second_pass_slots` (`p = P`, `e = (T-1) P`). LayerNorm,
+/// runs `mgdt::TokenLayout::second_pass_slots` (`p = P`, `e = (T-1) P`). LayerNorm,
 /// softmax, GELU, bias adds and embedding lookups are not counted (O(n d)).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct StepFlops {
@@ -93,8 +94,9 @@ pub struct StepFlops {
 impl StepFlops {
     /// Counts one window's step for `c` (see the type's docs for the formula).
     pub fn for_config(c: &Config) -> StepFlops {
-        let p_rows = mgdt::policy::first_pass_slots(c).len();
-        let second = mgdt::policy::second_pass_slots(c).len();
+        let layout = mgdt::TokenLayout::new(c);
+        let p_rows = layout.first_pass_slots().len();
+        let second = layout.second_pass_slots().len();
         let (a1, t1) = pass_flops(c, p_rows, 0, p_rows, c.num_returns);
         let (a2, t2) = pass_flops(
             c,
@@ -301,10 +303,7 @@ pub fn time_steps(
 /// The kernel the engine's transformer matmuls run on (`candle` when unpacked).
 pub fn kernel_name(engine: &Engine) -> String {
     engine
-        .model()
-        .blocks()
-        .first()
-        .and_then(|b| b.parts().1.projections()[0].kernel())
+        .kernel()
         .map_or_else(|| "candle".to_string(), |k| k.to_string())
 }
 
@@ -352,8 +351,8 @@ fn max_abs(a: &[f32], b: &[f32]) -> f64 {
 /// `windows` pseudo-random windows (frames, actions, rewards and the
 /// timestep-0 target return drawn from `seed`) and compares what they give.
 pub fn accuracy(
-    exact: &mgdt::MultiGameDecisionTransformer,
-    fast: &mgdt::MultiGameDecisionTransformer,
+    exact: &PackedModel,
+    fast: &PackedModel,
     windows: usize,
     seed: u64,
 ) -> anyhow::Result<Accuracy> {

@@ -1,248 +1,266 @@
-//! The element-wise and attention arithmetic of the packed policy passes, on
-//! plain `f32` slices, run on the kernel [`Pool`].
+//! Attention of packed policy passes on plain `f32` buffers, on the kernel
+//! [`Pool`]: one job per (window, segment, head), each
+//! `softmax(mask(q k^T / sqrt(key_size))) v` over a cached prefix of keys
+//! and values followed by the segment's own rows.
 //!
-//! Why not candle here: in a 200M step these ops touch a few MB each, and
-//! candle runs each as a separate pass (LayerNorm alone is ~9) on its own
-//! thread pool, which competed with the kernel pool for the 2 cores; they
-//! were ~40% of the fast step. Each function here is one pass over its rows.
-//!
-//! Every loop is written once, `#[inline(always)]`, and instantiated three
-//! times: inside a `#[target_feature(enable = "avx512f,fma")]` wrapper, inside
-//! an `"avx2,fma"` one (each chosen at run time where the CPU has it, see
-//! [`Build`]) and plain. All do the same IEEE operations in the same order,
-//! except that the two x86 builds fuse `a + b * c` into one FMA; within one
-//! machine results never depend on the thread count.
+//! The loops are written once, `#[inline(always)]`, and instantiated for
+//! AVX-512 (with hand-vectorised helpers: the auto-vectoriser turned the
+//! 4-query blocks into scalar code), AVX2 + FMA and portable builds, chosen
+//! at run time ([`Isa`]); all do the same IEEE operations in the same
+//! order except that the x86 builds fuse multiply-adds. In fast mode on a
+//! CPU with AMX the products run on bf16 tiles ([`attend_head_tiles`]).
 
-use mgdt_kernels::{exp_nonpositive, Pool};
+use std::ops::Range;
 
-/// A raw pointer that may cross into pool jobs; every user writes disjoint
-/// ranges (documented at each use).
-#[derive(Clone, Copy)]
-pub(crate) struct SyncPtr(*mut f32);
+use crate::activation::exp_nonpositive;
+use crate::util::{madd, Isa};
+use crate::Pool;
 
-// SAFETY: the pointee is plain f32 data; users write disjoint ranges.
-unsafe impl Send for SyncPtr {}
-unsafe impl Sync for SyncPtr {}
+/// The value masked logits are set to: the reference's -1e30 (not -inf),
+/// so a masked key weighs exactly 0 next to any real logit.
+const MASK_VALUE: f32 = -1e30;
 
-impl SyncPtr {
-    pub(crate) fn new(v: &mut [f32]) -> Self {
-        SyncPtr(v.as_mut_ptr())
-    }
-    fn at(self, i: usize) -> *mut f32 {
-        // SAFETY: callers stay inside the slice the pointer came from.
-        unsafe { self.0.add(i) }
-    }
-}
-
-/// Which instantiation of the loops this CPU runs.
-#[derive(Clone, Copy, PartialEq, Eq, Debug)]
-enum Build {
-    /// AVX-512F and FMA: the hand-vectorised attention helpers too.
-    Avx512,
-    /// AVX2 and FMA (x86-64 CPUs without AVX-512): the portable loops,
-    /// auto-vectorised on 8 lanes, multiply-adds fused.
-    Avx2,
-    /// Anything else: the portable loops, unfused.
-    Portable,
-}
-
-fn build() -> Build {
-    let f = mgdt_kernels::cpu_features();
-    if f.avx512f && f.avx2_fma {
-        Build::Avx512
-    } else if f.avx2_fma {
-        Build::Avx2
-    } else {
-        Build::Portable
-    }
-}
-
-/// `a + b * c`, fused where the build has FMA.
-#[inline(always)]
-fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
-    if FMA {
-        b.mul_add(c, a)
-    } else {
-        a + b * c
-    }
-}
-
-/// Runs `f(lo, hi)` over `0..n` in chunks of `chunk` on the pool.
-fn par_chunks(pool: &Pool, n: usize, chunk: usize, f: impl Fn(usize, usize) + Sync) {
-    let parts = n.div_ceil(chunk.max(1));
-    if parts <= 1 {
-        f(0, n);
-        return;
-    }
-    pool.run(parts, |p| f(p * chunk, ((p + 1) * chunk).min(n)));
-}
-
-/// Lanes of the partial sums (one zmm of f32).
+/// Lanes of the logit vectors (one zmm of f32).
 const LANES: usize = 16;
 
-/// Partial sums per row reduction: four vectors, so the adds of a row are
-/// four independent chains instead of one (LayerNorm was latency-bound).
-const PARTIALS: usize = 4 * LANES;
+/// Which keys each query may see, over the key rows prefix-then-own
+/// ([`AttentionJob::keys`]).
+///
+/// Kept as, per query, one past its last allowed key (keys past it are all
+/// masked) and the masked keys before that (none in the model's policy
+/// passes, but the mask is general), so the attention skips the masked tail.
+///
+/// ```
+/// use mgdt_kernels::AttentionMask;
+/// // Causal over three keys.
+/// let allowed = [true, false, false, true, true, false, true, true, true];
+/// let mask = AttentionMask::new(&allowed, 3);
+/// assert_eq!((mask.queries(), mask.keys()), (3, 3));
+/// ```
+#[derive(Debug, Clone)]
+pub struct AttentionMask {
+    keys: usize,
+    len: Vec<usize>,
+    masked: Vec<Vec<u32>>,
+}
 
-#[inline(always)]
-fn sum(x: &[f32]) -> f32 {
-    let mut acc = [0f32; PARTIALS];
-    let mut chunks = x.chunks_exact(PARTIALS);
-    for c in &mut chunks {
-        for l in 0..PARTIALS {
-            acc[l] += c[l];
+impl AttentionMask {
+    /// The mask of `allowed` (`[queries][keys]` row-major, true where the
+    /// query may see the key).
+    ///
+    /// # Panics
+    /// If `allowed` is not whole rows of `keys` values.
+    pub fn new(allowed: &[bool], keys: usize) -> Self {
+        assert!(
+            keys > 0 && allowed.len() % keys == 0,
+            "AttentionMask::new: {} values are not rows of {keys} keys",
+            allowed.len()
+        );
+        let mut len = Vec::with_capacity(allowed.len() / keys);
+        let mut masked = Vec::with_capacity(allowed.len() / keys);
+        for row in allowed.chunks_exact(keys) {
+            let end = row.iter().rposition(|&a| a).map_or(0, |i| i + 1);
+            len.push(end);
+            masked.push((0..end as u32).filter(|&j| !row[j as usize]).collect());
         }
+        AttentionMask { keys, len, masked }
     }
-    let mut s = chunks.remainder().iter().sum::<f32>();
-    for a in acc {
-        s += a;
+
+    /// Number of query rows.
+    pub fn queries(&self) -> usize {
+        self.len.len()
     }
-    s
+
+    /// Number of keys each query row covers.
+    pub fn keys(&self) -> usize {
+        self.keys
+    }
 }
 
-#[inline(always)]
-fn sum_sq_dev<const FMA: bool>(x: &[f32], mean: f32) -> f32 {
-    let mut acc = [0f32; PARTIALS];
-    let mut chunks = x.chunks_exact(PARTIALS);
-    for c in &mut chunks {
-        for l in 0..PARTIALS {
-            let d = c[l] - mean;
-            acc[l] = madd::<FMA>(acc[l], d, d);
+/// Rows of one head in a row-major buffer: row `i` is the `key_size`
+/// values at `data[start + i * stride..]`.
+#[derive(Debug, Clone, Copy)]
+pub struct HeadRows<'a> {
+    /// The buffer.
+    pub data: &'a [f32],
+    /// Offset of row 0's first value (the head's first column).
+    pub start: usize,
+    /// Number of rows.
+    pub rows: usize,
+    /// Values from one row to the next.
+    pub stride: usize,
+}
+
+impl HeadRows<'_> {
+    /// No rows.
+    pub const EMPTY: HeadRows<'static> = HeadRows {
+        data: &[],
+        start: 0,
+        rows: 0,
+        stride: 0,
+    };
+
+    /// Panics unless every row's `key_size` values lie inside `data`.
+    fn check(&self, key_size: usize, what: &str) {
+        if self.rows == 0 {
+            return;
         }
-    }
-    let mut s = 0f32;
-    for &v in chunks.remainder() {
-        let d = v - mean;
-        s = madd::<FMA>(s, d, d);
-    }
-    for a in acc {
-        s += a;
-    }
-    s
-}
-
-/// `hk.LayerNorm` of one row: `(x - mean) * (scale / sqrt(var + eps)) + offset`.
-#[inline(always)]
-fn layer_norm_row<const FMA: bool>(x: &[f32], scale: &[f32], offset: &[f32], out: &mut [f32]) {
-    let d = x.len() as f32;
-    let mean = sum(x) / d;
-    let var = sum_sq_dev::<FMA>(x, mean) / d;
-    let inv = 1.0 / (var + crate::model::LAYER_NORM_EPS as f32).sqrt();
-    for i in 0..x.len() {
-        out[i] = madd::<FMA>(offset[i], (x[i] - mean) * inv, scale[i]);
-    }
-}
-
-#[inline(always)]
-fn layer_norm_rows<const FMA: bool>(
-    x: &[f32],
-    scale: &[f32],
-    offset: &[f32],
-    out: &mut [f32],
-    lo: usize,
-    hi: usize,
-) {
-    let d = scale.len();
-    for r in lo..hi {
-        layer_norm_row::<FMA>(
-            &x[r * d..(r + 1) * d],
-            scale,
-            offset,
-            &mut out[(r - lo) * d..(r - lo + 1) * d],
+        let end = self.start + (self.rows - 1) * self.stride + key_size;
+        assert!(
+            end <= self.data.len(),
+            "attention: {what} rows reach value {end}, the buffer holds {}",
+            self.data.len()
         );
     }
-}
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-unsafe fn layer_norm_rows_avx512(
-    x: &[f32],
-    scale: &[f32],
-    offset: &[f32],
-    out: &mut [f32],
-    lo: usize,
-    hi: usize,
-) {
-    layer_norm_rows::<true>(x, scale, offset, out, lo, hi)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-unsafe fn layer_norm_row_avx512(x: &[f32], scale: &[f32], offset: &[f32], out: &mut [f32]) {
-    layer_norm_row::<true>(x, scale, offset, out)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn layer_norm_rows_avx2(
-    x: &[f32],
-    scale: &[f32],
-    offset: &[f32],
-    out: &mut [f32],
-    lo: usize,
-    hi: usize,
-) {
-    layer_norm_rows::<true>(x, scale, offset, out, lo, hi)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn layer_norm_row_avx2(x: &[f32], scale: &[f32], offset: &[f32], out: &mut [f32]) {
-    layer_norm_row::<true>(x, scale, offset, out)
-}
-
-/// LayerNorm of one row (`x.len() = scale.len()` values) into `out`, with
-/// the numbers of [`layer_norm`] (the same row function): for producers
-/// that lay out each row as it is made ([`mgdt_kernels::PackedLinear::stage_with`]).
-pub(crate) fn layer_norm_one(x: &[f32], scale: &[f32], offset: &[f32], out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    match build() {
-        // SAFETY: the CPU has AVX-512F and FMA (checked).
-        Build::Avx512 => return unsafe { layer_norm_row_avx512(x, scale, offset, out) },
-        // SAFETY: the CPU has AVX2 and FMA (checked).
-        Build::Avx2 => return unsafe { layer_norm_row_avx2(x, scale, offset, out) },
-        Build::Portable => {}
-    }
-    layer_norm_row::<false>(x, scale, offset, out);
-}
-
-/// LayerNorm over rows of `x` (`[rows, d]`, `d = scale.len()`) into `out`.
-pub(crate) fn layer_norm(pool: &Pool, x: &[f32], scale: &[f32], offset: &[f32], out: &mut [f32]) {
-    let d = scale.len();
-    assert_eq!(x.len(), out.len(), "layer_norm: input and output sizes");
-    let rows = x.len() / d;
-    let isa = build();
-    let outp = SyncPtr::new(out);
-    par_chunks(pool, rows, 16, |lo, hi| {
-        // SAFETY: rows lo..hi of `out` belong to this chunk alone.
-        let out = unsafe { std::slice::from_raw_parts_mut(outp.at(lo * d), (hi - lo) * d) };
-        #[cfg(target_arch = "x86_64")]
-        match isa {
-            // SAFETY: the CPU has AVX-512F and FMA (checked above).
-            Build::Avx512 => {
-                return unsafe { layer_norm_rows_avx512(x, scale, offset, out, lo, hi) }
-            }
-            // SAFETY: the CPU has AVX2 and FMA (checked above).
-            Build::Avx2 => return unsafe { layer_norm_rows_avx2(x, scale, offset, out, lo, hi) },
-            Build::Portable => {}
+    fn raw(&self) -> Rows {
+        if self.rows == 0 {
+            return Rows::EMPTY;
         }
-        let _ = isa;
-        layer_norm_rows::<false>(x, scale, offset, out, lo, hi);
-    });
+        Rows {
+            ptr: self.data[self.start..].as_ptr(),
+            rows: self.rows,
+            stride: self.stride,
+        }
+    }
+}
+
+/// One head of one segment of one window: for the `n`-th query (mask row
+/// `queries.start + n`), `out = softmax(mask(q k^T / sqrt(key_size))) v`.
+#[derive(Debug, Clone)]
+pub struct AttentionJob<'a> {
+    /// The keys: a cached prefix, then the segment's own rows.
+    pub keys: [HeadRows<'a>; 2],
+    /// The values, in the keys' order.
+    pub values: [HeadRows<'a>; 2],
+    /// Which keys each query may see.
+    pub mask: &'a AttentionMask,
+    /// The queries' rows of `mask`.
+    pub queries: Range<usize>,
+    /// The queries' vectors, one row per query (`rows` is `queries.len()`).
+    pub q: HeadRows<'a>,
+    /// Row of the output matrix that the first query's output goes to (the
+    /// others follow).
+    pub out_row: usize,
+    /// Column of the output matrix where this head's values start (a
+    /// multiple of `key_size`).
+    pub out_col: usize,
+}
+
+/// Runs every job on `pool`: job outputs go to `out`, a row-major matrix of
+/// `out_stride` values per row. With `bf16` (fast mode) on a CPU with AMX
+/// the products run on bf16 tiles (queries, keys, weights and values
+/// rounded to bf16, f32 accumulation and softmax); otherwise in f32.
+///
+/// # Panics
+/// If a job's rows lie outside their buffers, its key or value count
+/// differs from its mask's, its queries are not rows of the mask, its
+/// output is outside `out`, `key_size` is 0 or above 256, or two jobs
+/// write the same output values.
+pub fn attention(
+    pool: &Pool,
+    key_size: usize,
+    jobs: &[AttentionJob<'_>],
+    out: &mut [f32],
+    out_stride: usize,
+    bf16: bool,
+) {
+    assert!(
+        (1..=MAX_KS).contains(&key_size),
+        "attention: key size {key_size} outside 1..={MAX_KS}"
+    );
+    let mut regions = Vec::with_capacity(jobs.len());
+    for job in jobs {
+        let (nq, m) = (job.queries.len(), job.mask);
+        for (rows, what) in job.keys.iter().zip(["prefix key", "key"]) {
+            rows.check(key_size, what);
+        }
+        for (rows, what) in job.values.iter().zip(["prefix value", "value"]) {
+            rows.check(key_size, what);
+        }
+        let nk = job.keys[0].rows + job.keys[1].rows;
+        assert!(
+            nk == m.keys && job.values[0].rows + job.values[1].rows == m.keys,
+            "attention: {nk} keys for a mask over {}",
+            m.keys
+        );
+        assert!(
+            job.queries.end <= m.queries() && job.q.rows == nq,
+            "attention: queries {:?} ({} vectors) of a mask with {} rows",
+            job.queries,
+            job.q.rows,
+            m.queries()
+        );
+        job.q.check(key_size, "query");
+        assert!(
+            job.out_col % key_size == 0
+                && job.out_col + key_size <= out_stride
+                && (nq == 0 || (job.out_row + nq) * out_stride <= out.len()),
+            "attention: output rows {}..{} at column {} outside {} rows of {out_stride}",
+            job.out_row,
+            job.out_row + nq,
+            job.out_col,
+            out.len() / out_stride.max(1)
+        );
+        if nq > 0 {
+            regions.push((job.out_col, job.out_row, job.out_row + nq));
+        }
+    }
+    // Jobs write whole head columns of their rows: disjoint unless two of
+    // one column share a row.
+    regions.sort_unstable();
+    for w in regions.windows(2) {
+        assert!(
+            w[0].0 != w[1].0 || w[0].2 <= w[1].1,
+            "attention: two jobs write rows {}..{} and {}..{} of column {}",
+            w[0].1,
+            w[0].2,
+            w[1].1,
+            w[1].2,
+            w[0].0
+        );
+    }
+    let base = out.as_mut_ptr();
+    let raw: Vec<HeadJob<'_>> = jobs
+        .iter()
+        .map(|job| HeadJob {
+            keys: KeyRows {
+                prefix: job.keys[0].raw(),
+                own: job.keys[1].raw(),
+            },
+            values: KeyRows {
+                prefix: job.values[0].raw(),
+                own: job.values[1].raw(),
+            },
+            mask: job.mask,
+            queries: job.queries.clone(),
+            q: job.q.raw(),
+            out: Rows {
+                // In bounds (checked above); only this job writes there.
+                ptr: base.wrapping_add(job.out_row * out_stride + job.out_col) as *const f32,
+                rows: 0,
+                stride: out_stride,
+            },
+        })
+        .collect();
+    // SAFETY: every pointer was bounds-checked above against a buffer that
+    // outlives this call, the masks' lengths are at most the key counts, and
+    // no two jobs write the same output values.
+    unsafe { run_jobs(pool, key_size, &raw, bf16) }
 }
 
 /// Where one head's keys (or values) are: up to two runs of rows (the cached
 /// prefix, then the segment's own rows), each `rows` rows at `stride` floats,
 /// the head's `key_size` values starting at the pointer.
 #[derive(Clone, Copy)]
-pub(crate) struct Rows {
-    pub(crate) ptr: *const f32,
-    pub(crate) rows: usize,
-    pub(crate) stride: usize,
+struct Rows {
+    ptr: *const f32,
+    rows: usize,
+    stride: usize,
 }
 
 impl Rows {
-    pub(crate) const EMPTY: Rows = Rows {
+    const EMPTY: Rows = Rows {
         ptr: std::ptr::null(),
         rows: 0,
         stride: 0,
@@ -251,9 +269,9 @@ impl Rows {
 
 /// The key rows of one segment: `prefix` then `own`.
 #[derive(Clone, Copy)]
-pub(crate) struct KeyRows {
-    pub(crate) prefix: Rows,
-    pub(crate) own: Rows,
+struct KeyRows {
+    prefix: Rows,
+    own: Rows,
 }
 
 impl KeyRows {
@@ -265,7 +283,7 @@ impl KeyRows {
     /// # Safety
     /// `j < self.len()` and the runs are valid for reads of `key_size` values.
     #[inline(always)]
-    pub(crate) unsafe fn row(&self, j: usize, key_size: usize) -> &[f32] {
+    unsafe fn row(&self, j: usize, key_size: usize) -> &[f32] {
         let (r, j) = if j < self.prefix.rows {
             (self.prefix, j)
         } else {
@@ -273,15 +291,6 @@ impl KeyRows {
         };
         std::slice::from_raw_parts(r.ptr.add(j * r.stride), key_size)
     }
-}
-
-/// Which keys each query of a segment may see: `len[q]` is one past the last
-/// allowed key (keys past it are all masked), `masked[q]` the masked keys
-/// before it (in the policy passes there are none, but the mask is general).
-#[derive(Debug, Clone)]
-pub(crate) struct SegmentMask {
-    pub(crate) len: Vec<usize>,
-    pub(crate) masked: Vec<Vec<u32>>,
 }
 
 thread_local! {
@@ -341,7 +350,7 @@ unsafe fn attend_head<const FMA: bool, const AVX512: bool, const KS: usize, cons
         }
     }
     let scale = (key_size as f32).sqrt();
-    let mask_value = crate::model::MASK_VALUE as f32;
+    let mask_value = MASK_VALUE;
     // Queries in blocks of QB: each key and value vector loaded feeds QB
     // FMA chains instead of one.
     for (block, q0) in queries.clone().step_by(QB).enumerate() {
@@ -490,7 +499,7 @@ mod x86 {
                         _mm512_setzero_ps()
                     }
                 });
-                let cols = mgdt_kernels::simd::transpose16(rows);
+                let cols = crate::simd::transpose16(rows);
                 for (c, col) in cols.iter().enumerate() {
                     _mm512_storeu_ps(kt.add((d0 + c) * nkp + j0), *col);
                 }
@@ -610,7 +619,10 @@ mod x86 {
 /// Queries per attention block.
 const QB: usize = 4;
 /// The largest key size the attention supports (its accumulators live on the stack).
-pub(crate) const MAX_KS: usize = 256;
+const MAX_KS: usize = 256;
+
+/// The largest key size [`attention`] supports.
+pub const MAX_KEY_SIZE: usize = MAX_KS;
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
@@ -669,12 +681,12 @@ thread_local! {
 /// accumulation; masking and the softmax stay in f32 as in [`attend_head`].
 ///
 /// # Safety
-/// As [`attention`]; [`mgdt_kernels::tiles::available`] and AVX-512F.
+/// As [`attention`]; [`crate::tiles::available`] and AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn attend_head_tiles(key_size: usize, job: &HeadJob<'_>, ts: &mut TileScratch) {
-    use crate::model::grow;
-    use mgdt_kernels::tiles;
+    use crate::tiles;
+    use crate::util::grow;
     let (keys, values, mask, queries) = (job.keys, job.values, job.mask, job.queries.clone());
     let (nq, nk) = (queries.len(), keys.len());
     let (mt, nt) = (nq.div_ceil(tiles::TILE_ROWS), nk.div_ceil(tiles::TILE_COLS));
@@ -690,7 +702,7 @@ unsafe fn attend_head_tiles(key_size: usize, job: &HeadJob<'_>, ts: &mut TileScr
     tiles::pack_b_columns(key_size, nk, |j| keys.row(j, key_size), &mut ts.k);
     let dims = [mt, key_size.div_ceil(tiles::TILE_K), nt];
     tiles::matmul(&ts.q, &ts.k, dims, &mut ts.s, ldc);
-    let mask_value = crate::model::MASK_VALUE as f32;
+    let mask_value = MASK_VALUE;
     grow(&mut ts.totals, nq);
     for (n, total) in ts.totals[..nq].iter_mut().enumerate() {
         let qi = queries.start + n;
@@ -729,15 +741,15 @@ unsafe fn attend_head_tiles(key_size: usize, job: &HeadJob<'_>, ts: &mut TileScr
 }
 
 /// One attention job: a head of one segment of one window.
-pub(crate) struct HeadJob<'a> {
-    pub(crate) keys: KeyRows,
-    pub(crate) values: KeyRows,
-    pub(crate) mask: &'a SegmentMask,
-    pub(crate) queries: std::ops::Range<usize>,
+struct HeadJob<'a> {
+    keys: KeyRows,
+    values: KeyRows,
+    mask: &'a AttentionMask,
+    queries: std::ops::Range<usize>,
     /// The `n`-th query's head values at `ptr + n * stride` (`rows` unused).
-    pub(crate) q: Rows,
+    q: Rows,
     /// Where the `n`-th query's output goes (`rows` unused).
-    pub(crate) out: Rows,
+    out: Rows,
 }
 
 // SAFETY: the pointers are read-only views of buffers that outlive the pool
@@ -747,15 +759,15 @@ unsafe impl Sync for HeadJob<'_> {}
 
 /// Runs every head job on the pool. With `bf16` (fast mode) and AMX
 /// usable, on tiles ([`attend_head_tiles`]); otherwise in f32 (AVX-512,
-/// AVX2 + FMA or portable: [`Build`]).
+/// AVX2 + FMA or portable: [`Isa`]).
 ///
 /// # Safety
 /// Every job's pointers are valid for the rows its mask and queries name,
 /// and no two jobs write the same output values.
-pub(crate) unsafe fn attention(pool: &Pool, key_size: usize, jobs: &[HeadJob<'_>], bf16: bool) {
-    let isa = build();
+unsafe fn run_jobs(pool: &Pool, key_size: usize, jobs: &[HeadJob<'_>], bf16: bool) {
+    let isa = Isa::get();
     #[cfg(target_arch = "x86_64")]
-    if bf16 && isa == Build::Avx512 && mgdt_kernels::tiles::available() {
+    if bf16 && isa == Isa::Avx512 && crate::tiles::available() {
         pool.run(jobs.len(), |i| {
             TILE_SCRATCH.with(|cell| attend_head_tiles(key_size, &jobs[i], &mut cell.borrow_mut()));
         });
@@ -768,9 +780,9 @@ pub(crate) unsafe fn attention(pool: &Pool, key_size: usize, jobs: &[HeadJob<'_>
             let (kt, s) = &mut *cell.borrow_mut();
             #[cfg(target_arch = "x86_64")]
             match isa {
-                Build::Avx512 => return attend_head_avx512(key_size, job, kt, s),
-                Build::Avx2 => return attend_head_avx2(key_size, job, kt, s),
-                Build::Portable => {}
+                Isa::Avx512 => return attend_head_avx512(key_size, job, kt, s),
+                Isa::Avx2 => return attend_head_avx2(key_size, job, kt, s),
+                Isa::Portable => {}
             }
             let _ = isa;
             attend_head::<false, false, 0, MAX_KS>(key_size, job, kt, s);
@@ -807,7 +819,8 @@ mod tests {
             let own: Vec<f32> = (0..nq * stride).map(|i| noise(i, ks) * 2.0).collect();
             let prefix: Vec<f32> = (0..np * 2 * ks).map(|i| noise(i, ks + 1) * 2.0).collect();
             // own row r: q = [0, ks), k = [ks, 2ks), v = [2ks, 3ks); prefix row: k then v.
-            let mask = SegmentMask {
+            let mask = AttentionMask {
+                keys: nk,
                 len: (0..nq).map(|q| (np + q + 1 + q % 3).min(nk)).collect(),
                 masked: (0..nq)
                     .map(|q| {
@@ -903,8 +916,8 @@ mod tests {
                 // SAFETY: the buffers above hold every row the job names.
                 unsafe {
                     match build {
-                        0 => attention(&pool, ks, std::slice::from_ref(&job), false),
-                        2 => attention(&pool, ks, std::slice::from_ref(&job), true),
+                        0 => run_jobs(&pool, ks, std::slice::from_ref(&job), false),
+                        2 => run_jobs(&pool, ks, std::slice::from_ref(&job), true),
                         #[cfg(target_arch = "x86_64")]
                         3 => {
                             let (mut kt, mut s) = (Vec::new(), Vec::new());
@@ -920,7 +933,7 @@ mod tests {
             };
             // Build 3, the AVX2 one, also where the dispatch (build 0)
             // picks AVX-512.
-            let avx2 = cfg!(target_arch = "x86_64") && mgdt_kernels::cpu_features().avx2_fma;
+            let avx2 = cfg!(target_arch = "x86_64") && crate::cpu_features().avx2_fma;
             if !avx2 {
                 eprintln!("skipping the AVX2 build: the CPU has no AVX2 + FMA");
             }
@@ -942,7 +955,7 @@ mod tests {
             // in the worst case but ~0.02 typically; the outputs (|v| <= 2)
             // are held to 0.05, about eight times what this test measures, and must
             // differ from f32 somewhere (or the tiles did not run).
-            if mgdt_kernels::tiles::available() {
+            if crate::tiles::available() {
                 let got = run(2);
                 let worst = got
                     .iter()
@@ -956,55 +969,7 @@ mod tests {
                 );
                 eprintln!("key size {ks}: bf16 tiles max abs error {worst:.2e}");
             } else {
-                eprintln!(
-                    "skipping the AMX tiles build: {}",
-                    mgdt_kernels::cpu_features()
-                );
-            }
-        }
-    }
-
-    #[test]
-    fn layer_norm_matches_f64() {
-        let pool = Pool::new(2).unwrap();
-        // 37: remainder only; 150: two 64-wide partial-sum chunks and a remainder.
-        for d in [37usize, 150] {
-            let rows = 40;
-            let x: Vec<f32> = (0..rows * d)
-                .map(|i| ((i * 7919) % 113) as f32 * 0.1 - 5.0)
-                .collect();
-            let scale: Vec<f32> = (0..d).map(|i| 0.5 + i as f32 * 0.03).collect();
-            let offset: Vec<f32> = (0..d).map(|i| i as f32 * -0.01).collect();
-            // The build this CPU dispatches to, on the pool, the portable one
-            // and, where the CPU has it, the AVX2 one.
-            let mut pooled = vec![0f32; rows * d];
-            layer_norm(&pool, &x, &scale, &offset, &mut pooled);
-            let mut portable = vec![0f32; rows * d];
-            layer_norm_rows::<false>(&x, &scale, &offset, &mut portable, 0, rows);
-            #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))]
-            let mut builds = vec![("dispatched", pooled), ("portable", portable)];
-            #[cfg(target_arch = "x86_64")]
-            if mgdt_kernels::cpu_features().avx2_fma {
-                let mut avx2 = vec![0f32; rows * d];
-                // SAFETY: AVX2 and FMA checked above.
-                unsafe { layer_norm_rows_avx2(&x, &scale, &offset, &mut avx2, 0, rows) };
-                builds.push(("avx2", avx2));
-            }
-            for (build, out) in &builds {
-                for r in 0..rows {
-                    let row: Vec<f64> = x[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
-                    let mean = row.iter().sum::<f64>() / d as f64;
-                    let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / d as f64;
-                    for i in 0..d {
-                        let want = (row[i] - mean) / (var + 1e-5).sqrt() * scale[i] as f64
-                            + offset[i] as f64;
-                        let got = out[r * d + i] as f64;
-                        assert!(
-                            (got - want).abs() < 1e-5,
-                            "{build}, d {d}, row {r} col {i}: {got} vs {want}"
-                        );
-                    }
-                }
+                eprintln!("skipping the AMX tiles build: {}", crate::cpu_features());
             }
         }
     }

@@ -1,6 +1,6 @@
 //! A steady stream of agent steps on a packed backend does not allocate the
 //! first pass's key-value cache anew: `Engine::decide` hands the previous
-//! step's buffers back to the model (`MultiGameDecisionTransformer::recycle`)
+//! step's buffers back to the model (`mgdt_packed::PackedModel::recycle`)
 //! and the next pass fills them.
 //!
 //! Measured with a counting global allocator (this file is its own test

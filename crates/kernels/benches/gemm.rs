@@ -14,7 +14,7 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use mgdt_kernels::{cpu_features, Kernel, PackedLinear, Pool};
+use mgdt_kernels::{cpu_features, Epilogue, Input, Kernel, Output, PackedLinear, Pool};
 
 const LAYERS: usize = 10;
 
@@ -172,7 +172,7 @@ fn bench_kernel(kernel: Kernel, ms: &[usize], reps: &dyn Fn(usize) -> usize, poo
                 let l = &layers[i % layers.len()];
                 let x = if l.k() == 1280 { &xs[0] } else { &xs[1] };
                 let o = &mut out[..m * l.n()];
-                l.forward(x, m, o, pool);
+                l.run(Input::Rows(x), Output::Rows(o), Epilogue::Store, pool);
                 std::hint::black_box(&o);
             }
         });

@@ -15,8 +15,9 @@
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use crate::kind::Epilogue;
+use crate::pool::Pool;
 use crate::util::SendPtr;
-use crate::{Epilogue, Pool};
 
 const SQRT_2_OVER_PI: f32 = 0.797_884_6;
 /// `sqrt(2/pi) * 0.044715`: `u = x (sqrt(2/pi) + this x^2)`.
@@ -156,13 +157,13 @@ pub fn gelu_tanh_inplace(v: &mut [f32], pool: &Pool) {
 /// [`gelu_tanh`] over `s` in place, vectorised where the CPU allows.
 fn gelu_slice(s: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if crate::cpu_features().avx512f {
+    if crate::cpu::cpu_features().avx512f {
         // SAFETY: AVX-512F checked just above.
         unsafe { x86::gelu_slice(s) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if crate::cpu_features().avx2_fma {
+    if crate::cpu::cpu_features().avx2_fma {
         // SAFETY: AVX2 and FMA checked just above.
         unsafe { x86::avx2::gelu_slice(s) };
         return;
@@ -175,13 +176,13 @@ fn gelu_slice(s: &mut [f32]) {
 /// `gelu(acc + bias)` (Gelu) or `dst + (acc + bias)` (AddTo).
 pub(crate) fn epilogue_row(dst: &mut [f32], acc: &[f32], bias: &[f32], epi: Epilogue) {
     #[cfg(target_arch = "x86_64")]
-    if crate::cpu_features().avx512f {
+    if crate::cpu::cpu_features().avx512f {
         // SAFETY: AVX-512F checked just above.
         unsafe { x86::epilogue_row(dst, acc, bias, epi) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if crate::cpu_features().avx2_fma {
+    if crate::cpu::cpu_features().avx2_fma {
         // SAFETY: AVX2 and FMA checked just above.
         unsafe { x86::avx2::epilogue_row(dst, acc, bias, epi) };
         return;
@@ -518,7 +519,7 @@ mod tests {
     #[test]
     fn avx2_and_scalar_agree_bitwise() {
         #[cfg(target_arch = "x86_64")]
-        if crate::cpu_features().avx2_fma {
+        if crate::cpu::cpu_features().avx2_fma {
             let mut v: Vec<f32> = (0..100_003).map(|i| (i as f32 - 50_000.0) * 7e-4).collect();
             v.extend([
                 0.0,

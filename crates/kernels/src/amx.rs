@@ -10,9 +10,8 @@
 //!   values are exact in the f32 accumulator, so the result is as accurate
 //!   as an f32 FMA loop (`tests/correctness.rs` holds it to the f32 `gemm`
 //!   crate's own error against f64) at six times the tile work, which AMX
-//!   still does faster than the FMA units: the 40 GEMMs of a 200M step took
-//!   4.35 s against 7.23 s for the AVX-512 f32 kernel at M = 4864 and
-//!   180 against 206 ms at M = 152, same run (2026-12-12, 14:12 UTC).
+//!   still does faster than the FMA units (measurements: docs/benchmarks.md,
+//!   "Kernel design measurements").
 //!
 //! Design:
 //! - all 8 tiles are 16 rows x 64 bytes: C tiles tmm0-3 (16 x 16 f32),
@@ -21,14 +20,12 @@
 //! - `P = 1`: one row tile x the 32 columns of two panels per tile call
 //!   (4 C tiles; each A tile, read from L2, feeds four products, the B
 //!   tiles come from L1), a 2 x 2 block of row tiles x one panel for a
-//!   group's last odd panel (1 x 2 for a last odd row tile). One row tile
-//!   x two panels against 2 x 2: 1250-1369 against 1353-1445 ms per 40-GEMM
-//!   step at M = 4864 in three paired runs, 39-51 against 42-52 ms at M = 152;
+//!   group's last odd panel (1 x 2 for a last odd row tile), faster than
+//!   2 x 2 everywhere;
 //! - `P = 3`: 2 x 2 row tiles x one panel, the six part products per
 //!   k-block in an order that reloads two of the four operand tiles between
 //!   groups of four products, each load right after the last product that
-//!   reads its tile (tiles are not renamed): 4.35-4.5 against 4.8-5.4 s at
-//!   M = 4864 for the plain order;
+//!   reads its tile (tiles are not renamed), faster than the plain order;
 //! - weights packed once into `[panel of 32 cols][k-block of 32][P parts][2
 //!   tiles]` 1 KiB tiles in 2 MiB huge pages (see `scratch`);
 //! - activations rounded to bf16 (AVX-512, the rounding of
@@ -52,35 +49,10 @@
 //!   L2 anyway (one row block of <= 768 KiB), else as wide as the partial-sum
 //!   budget allows (M = 152, K = 5120: 1.6 MB of activations per unit).
 //!
-//! Why (2 vCPUs of a Sapphire Rapids VM, 2026-12-12, 40-matmul 200M step,
-//! best of 7, the previous kernel in the same session back to back):
-//! - M = 36: 27.5-28.3 -> 20.7-21.6 ms. Bound by the weight stream:
-//!   `prefetcht1` lets a core keep more misses in flight than `prefetcht0`
-//!   (a 2-thread streaming microbenchmark: 22-23 GB/s against 16-19 GB/s);
-//! - M = 152: 59-72 -> 38.9-44.9 ms. The previous kernel spent ~15% in
-//!   scalar activation packing and ~10% in a scalar epilogue. What is left
-//!   is about the SUM of compute (1.9 TFLOP/s per core with operands in
-//!   cache) and streaming (11-12 GB/s per core) time: on this VM an AMX core
-//!   does not overlap the two (a microbenchmark of the bare loop gave the
-//!   same sum, whatever the prefetch distance or hint; one thread computing
-//!   while the other only streams the next matrices' weights was no faster
-//!   than that one thread alone: 66-72 ms either way), so 28 ms was not
-//!   reached;
-//! - M = 4864: 1.93-2.07 -> 1.28-1.36 s (0.92-0.99 -> 1.40-1.49 TFLOP/s):
-//!   the previous order re-read a 512-row block's activations from DRAM for
-//!   every panel. Now bound by memory traffic too (activations re-read per
-//!   column group, weights per row block, 25-100 MB f32 inputs and outputs
-//!   per layer), short of 2.5 TFLOP/s.
-//! - Tried, not kept: K chunks of 16 (slower: 1.9 vs 1.5 ms on a
-//!   1280 x 3840 layer at M = 152) or 4 and 6 (no better; 4 is 10-20%
-//!   slower at M = 4864 with two panels per call); prefetching 1, 4,
-//!   8 or 16 chunks ahead (no better than 2); one prefetch per 1-4 KiB
-//!   leaving the rest to the hardware prefetcher (15-20% slower); software
-//!   prefetch of the activations into L1 (slower); whole-K runs with the
-//!   sums in tiles at large M (5-10% slower than the chunked order);
-//!   partial-sum budgets of 256 KiB and 1 MiB (no better); loading the
-//!   next k-block's operands of the 2 x 2 call right after their tiles'
-//!   last readers (within noise).
+//! Why this shape: it is bound by the weight stream at small M (hence
+//! `prefetcht1`, which keeps more misses in flight) and by memory traffic at
+//! large M (hence the chunk order); the measurements and what was tried and
+//! not kept are in docs/benchmarks.md, "Kernel design measurements".
 //!
 //! Tile configuration is per thread: each thread loads it before its first
 //! work unit of a job and releases the tiles at the end, so a pool thread
@@ -161,10 +133,11 @@ pub(crate) fn tile_values<const P: usize>(m: usize, k: usize) -> usize {
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{tile_values, Input, Output, KB, NP};
+    use crate::kind::Epilogue;
     use crate::pool::wait_until;
+    use crate::pool::Pool;
     use crate::scratch::AVec;
     use crate::util::{div_ceil, SendPtr};
-    use crate::{Epilogue, Pool};
     use std::arch::asm;
     use std::sync::atomic::{AtomicUsize, Ordering};
 

@@ -13,8 +13,8 @@
 use std::ops::Range;
 
 use crate::activation::exp_nonpositive;
+use crate::pool::Pool;
 use crate::util::{madd, Isa};
-use crate::Pool;
 
 /// The value masked logits are set to: the reference's -1e30 (not -inf),
 /// so a masked key weighs exactly 0 next to any real logit.
@@ -933,7 +933,7 @@ mod tests {
             };
             // Build 3, the AVX2 one, also where the dispatch (build 0)
             // picks AVX-512.
-            let avx2 = cfg!(target_arch = "x86_64") && crate::cpu_features().avx2_fma;
+            let avx2 = cfg!(target_arch = "x86_64") && crate::cpu::cpu_features().avx2_fma;
             if !avx2 {
                 eprintln!("skipping the AVX2 build: the CPU has no AVX2 + FMA");
             }
@@ -969,7 +969,10 @@ mod tests {
                 );
                 eprintln!("key size {ks}: bf16 tiles max abs error {worst:.2e}");
             } else {
-                eprintln!("skipping the AMX tiles build: {}", crate::cpu_features());
+                eprintln!(
+                    "skipping the AMX tiles build: {}",
+                    crate::cpu::cpu_features()
+                );
             }
         }
     }

@@ -17,12 +17,9 @@
 //!   partial K sums in a compact per-thread buffer, `out` written once,
 //!   finished, with the epilogue applied in registers.
 //!
-//! Measured (2 vCPUs of an AMD EPYC, Zen 2, 2026-12-18; docs/benchmarks.md):
-//! the 40 matmuls of a batch-1 step (M = 154) take 449-465 ms against the
-//! `gemm` crate's 534-616 ms in the same runs, and the two tie at M = 1232;
-//! one thread runs at 81% of a register-only FMA loop. 192-row blocks,
-//! column-group unit order, `prefetcht1` of the next weight micro-panel and
-//! a k loop unrolled by 4 were no faster (the prefetch was 8% slower).
+//! It beats the `gemm` crate at the step's small M and ties at large M
+//! (measurements, and what was tried and not kept: docs/benchmarks.md,
+//! "Kernel design measurements").
 //!
 //! Each output element is computed by exactly one thread as the same sum
 //! `((b + S_0) + S_1) + ...` of K-block FMA chains `S_i`, so results are
@@ -31,13 +28,14 @@
 #[cfg(target_arch = "x86_64")]
 use crate::bf16::round_to_bf16;
 #[cfg(target_arch = "x86_64")]
+use crate::kind::Epilogue;
+#[cfg(target_arch = "x86_64")]
 use crate::pool::wait_until;
+use crate::pool::Pool;
 #[cfg(target_arch = "x86_64")]
 use crate::scratch::AVec;
 #[cfg(target_arch = "x86_64")]
 use crate::util::{div_ceil, SendPtr};
-#[cfg(target_arch = "x86_64")]
-use crate::{Epilogue, Pool};
 #[cfg(target_arch = "x86_64")]
 use std::sync::atomic::{AtomicUsize, Ordering};
 

@@ -13,25 +13,20 @@
 //! - K blocked by `KC = 128` (a 16 KiB weight micro-panel stays in L1 while
 //!   all row blocks pass over it), rows blocked by `MC = 192`;
 //! - each micro-kernel call `prefetcht1`s its share of the unit's next
-//!   micro-panel, which comes from DRAM (11.4 -> 10.1 ms on one core for a
-//!   1280 x 3840 layer at M = 152);
+//!   micro-panel, which comes from DRAM;
 //! - work units of `MC` rows x 4 panels (128 columns), taken dynamically;
 //!   wider (up to 16 panels) where the packed activations exceed 1 MiB
 //!   (M = 152, K = 5120), 8 panels at large M, so each unit's re-read of
-//!   the activations is shared by more columns (M = 4864: 262-270 ->
-//!   266-281 GFLOP/s in 2 paired runs);
+//!   the activations is shared by more columns;
 //! - partial K sums live in a compact per-thread buffer (<= 96 KiB per
 //!   unit at 4 panels), not in `out`: `out` rows are n floats apart, so
 //!   reloading partials there every K block cost a TLB page per row and, at
-//!   large M, DRAM traffic (M = 152 step: 250-295 -> 209-225 ms in 2 paired
-//!   runs). `out` is written once, finished, with the epilogue applied in
-//!   registers (AddTo reads the residual there only then).
+//!   large M, DRAM traffic. `out` is written once, finished, with the
+//!   epilogue applied in registers (AddTo reads the residual there only then).
 //!
-//! Measured (2 vCPUs, 2026-12-12, noisy shared VM): the micro-kernel runs at
-//! ~155 GFLOP/s on one core while a register-only 12 x 32 FMA loop ran at
-//! ~172 at the same time, so the kernel is within ~10% of the core; KC of
-//! 192, 256 or 384 changed nothing measurable (< 3%); prefetching
-//! activations into L1 did not help.
+//! The micro-kernel runs within ~10% of a register-only FMA loop; the
+//! measurements behind each choice are in docs/benchmarks.md, "Kernel design
+//! measurements".
 //!
 //! Each output element is computed by exactly one thread as the same sum
 //! `((b + S_0) + S_1) + ...` of K-block FMA chains `S_i`, so results are
@@ -40,13 +35,14 @@
 #[cfg(target_arch = "x86_64")]
 use crate::bf16::round_to_bf16;
 #[cfg(target_arch = "x86_64")]
+use crate::kind::Epilogue;
+#[cfg(target_arch = "x86_64")]
 use crate::pool::wait_until;
+use crate::pool::Pool;
 #[cfg(target_arch = "x86_64")]
 use crate::scratch::AVec;
 #[cfg(target_arch = "x86_64")]
 use crate::util::{div_ceil, SendPtr};
-#[cfg(target_arch = "x86_64")]
-use crate::{Epilogue, Pool};
 #[cfg(target_arch = "x86_64")]
 use std::sync::atomic::{AtomicUsize, Ordering};
 

@@ -3,7 +3,7 @@
 use std::fmt;
 use std::sync::OnceLock;
 
-use crate::{Kernel, Precision};
+use crate::kind::{Kernel, Precision};
 
 /// What this process found on the CPU it runs on, and which kernel each
 /// [`Precision`] uses by default.

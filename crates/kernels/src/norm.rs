@@ -8,8 +8,8 @@
 //! except that the x86 builds fuse `a + b * c`; within one machine the
 //! results never depend on the thread count.
 
+use crate::pool::Pool;
 use crate::util::{madd, Isa, SendPtr};
-use crate::Pool;
 
 /// A LayerNorm's parameters (`hk.LayerNorm` with scale and offset): row
 /// `x` of `scale.len()` values becomes `(x - mean) * (1 / sqrt(var + eps))
@@ -145,7 +145,7 @@ fn par_chunks(pool: &Pool, n: usize, chunk: usize, f: impl Fn(usize, usize) + Sy
 impl LayerNorm<'_> {
     /// One row (`x.len() == scale.len()` values) into `out`, with the
     /// numbers of [`LayerNorm::rows`]: for producers that lay out each row
-    /// as it is made (the row function of [`crate::PackedLinear::stage_with`]).
+    /// as it is made ([`crate::Input::Fill`]).
     ///
     /// # Panics
     /// If `x`, `out`, `scale` and `offset` differ in length.
@@ -241,7 +241,7 @@ mod tests {
             #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))]
             let mut builds = vec![("dispatched", pooled), ("portable", portable)];
             #[cfg(target_arch = "x86_64")]
-            if crate::cpu_features().avx2_fma {
+            if crate::cpu::cpu_features().avx2_fma {
                 let mut avx2 = vec![0f32; rows * d];
                 // SAFETY: AVX2 and FMA checked above.
                 unsafe { norm_rows_avx2(&ln, &x, &mut avx2, 0, rows) };

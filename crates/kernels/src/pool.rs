@@ -20,8 +20,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 
+use crate::kind::KernelError;
 use crate::scratch::Scratch;
-use crate::KernelError;
 
 /// How many times a waiting thread polls before it yields or sleeps: about
 /// 50-100 us, longer than the gap between two matmuls of one forward pass.

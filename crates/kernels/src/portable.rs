@@ -12,12 +12,12 @@
 
 use crate::activation::epilogue_row;
 use crate::bf16::round_to_bf16;
-use crate::Epilogue;
+use crate::kind::Epilogue;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use crate::pool::wait_until;
+use crate::pool::Pool;
 use crate::util::{div_ceil, SendPtr};
-use crate::Pool;
 
 const CHUNK: usize = 256;
 

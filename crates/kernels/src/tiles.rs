@@ -16,7 +16,7 @@
 //! Every function needs [`available`] (AMX-BF16 with the OS's tile
 //! permission, and AVX-512F for the packing) and panics without it.
 
-use crate::cpu_features;
+use crate::cpu::cpu_features;
 
 /// Rows per tile (of A and of the product).
 pub const TILE_ROWS: usize = 16;
@@ -408,7 +408,7 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{bf16_bits_to_f32, f32_to_bf16_bits};
+    use crate::bf16::{bf16_bits_to_f32, f32_to_bf16_bits};
 
     fn noise(i: usize, seed: usize) -> f32 {
         let x = (i as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (seed as u64) << 32;

@@ -70,7 +70,7 @@ pub(crate) enum Isa {
 
 impl Isa {
     pub(crate) fn get() -> Isa {
-        let f = crate::cpu_features();
+        let f = crate::cpu::cpu_features();
         if f.avx512f && f.avx2_fma {
             Isa::Avx512
         } else if f.avx2_fma {

@@ -13,8 +13,8 @@
 use std::sync::OnceLock;
 
 use mgdt_kernels::{
-    cpu_features, gelu_tanh, gelu_tanh_inplace, round_to_bf16, Epilogue, Kernel, KernelError,
-    PackedLinear, Pool, Precision,
+    cpu_features, gelu_tanh, gelu_tanh_inplace, round_to_bf16, Epilogue, Input, Kernel,
+    KernelError, Output, PackedLinear, Pool, Precision,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -143,7 +143,12 @@ fn check_kernel(kernel: Kernel) -> bool {
         assert_eq!(l.kernel(), kernel);
         // Garbage in the output must be overwritten, not accumulated into.
         let mut out = vec![f32::NAN; case.m * case.n];
-        l.forward(&case.x, case.m, &mut out, &pool);
+        l.run(
+            Input::Rows(&case.x),
+            Output::Rows(&mut out),
+            Epilogue::Store,
+            &pool,
+        );
         let shape = format!(
             "m={} k={} n={} bias={}",
             case.m,
@@ -251,7 +256,12 @@ fn f32_amx_split_is_as_accurate_as_f32_fma() {
         let fma = layer(case, Kernel::F32Portable).expect("portable runs everywhere");
         let run = |l: &PackedLinear| {
             let mut out = vec![0.0f32; case.m * case.n];
-            l.forward(&case.x, case.m, &mut out, &pool);
+            l.run(
+                Input::Rows(&case.x),
+                Output::Rows(&mut out),
+                Epilogue::Store,
+                &pool,
+            );
             max_rel_err(&out, &case.exact)
         };
         let (e_split, e_fma) = (run(&split), run(&fma));
@@ -327,7 +337,12 @@ fn thread_count_does_not_change_results() {
                 .iter()
                 .map(|p| {
                     let mut out = vec![0.0f32; case.m * case.n];
-                    l.forward(&case.x, case.m, &mut out, p);
+                    l.run(
+                        Input::Rows(&case.x),
+                        Output::Rows(&mut out),
+                        Epilogue::Store,
+                        p,
+                    );
                     out
                 })
                 .collect();
@@ -361,10 +376,20 @@ fn repeated_calls_with_shrinking_m_stay_correct() {
     for kernel in Kernel::ALL {
         let Ok(l) = layer(case, kernel) else { continue };
         let mut big = vec![0.0f32; case.m * case.n];
-        l.forward(&case.x, case.m, &mut big, &pool);
+        l.run(
+            Input::Rows(&case.x),
+            Output::Rows(&mut big),
+            Epilogue::Store,
+            &pool,
+        );
         let m = 5;
         let mut small = vec![0.0f32; m * case.n];
-        l.forward(&case.x[..m * case.k], m, &mut small, &pool);
+        l.run(
+            Input::Rows(&case.x[..m * case.k]),
+            Output::Rows(&mut small),
+            Epilogue::Store,
+            &pool,
+        );
         let reference = if kernel.precision() == mgdt_kernels::Precision::F32 {
             &case.exact
         } else {
@@ -383,17 +408,27 @@ fn zero_rows_is_a_no_op() {
     for kernel in Kernel::ALL {
         let Ok(l) = layer(c, kernel) else { continue };
         let mut out: [f32; 0] = [];
-        l.forward(&[], 0, &mut out, &pool);
+        l.run(
+            Input::Rows(&[]),
+            Output::Rows(&mut out),
+            Epilogue::Store,
+            &pool,
+        );
     }
 }
 
 #[test]
-#[should_panic(expected = "PackedLinear::forward input: expected m*k = 2*96 = 192 values, got 96")]
+#[should_panic(expected = "PackedLinear::run input: 95 values are not rows of k = 96")]
 fn wrong_input_length_panics_with_shapes() {
     let c = &cases()[0];
     let l = PackedLinear::new(&c.w, None, c.k, c.n, mgdt_kernels::Precision::F32);
     let mut out = vec![0.0; 2 * c.n];
-    l.forward(&c.x[..96], 2, &mut out, &pool(1));
+    l.run(
+        Input::Rows(&c.x[..95]),
+        Output::Rows(&mut out),
+        Epilogue::Store,
+        &pool(1),
+    );
 }
 
 #[test]
@@ -447,15 +482,25 @@ fn check_epilogues(kernel: Kernel) -> bool {
         let len = case.m * case.n;
         let shape = format!("{kernel} m={} k={} n={}", case.m, case.k, case.n);
         let mut stored = vec![f32::NAN; len];
-        l.forward_with(&case.x, case.m, &mut stored, &pool, Epilogue::Store);
+        l.run(
+            Input::Rows(&case.x),
+            Output::Rows(&mut stored),
+            Epilogue::Store,
+            &pool,
+        );
         let mut plain = vec![f32::NAN; len];
-        l.forward(&case.x, case.m, &mut plain, &pool);
+        l.run(
+            Input::Rows(&case.x),
+            Output::Rows(&mut plain),
+            Epilogue::Store,
+            &pool,
+        );
         assert!(
             stored
                 .iter()
                 .zip(&plain)
                 .all(|(a, b)| a.to_bits() == b.to_bits()),
-            "{shape}: forward_with(Store) differs from forward"
+            "{shape}: run(Store) differs from the plain product"
         );
         let reference = if kernel.precision() == Precision::F32 {
             &case.exact
@@ -465,7 +510,12 @@ fn check_epilogues(kernel: Kernel) -> bool {
         let scale = reference.iter().fold(1e-30f64, |a, &v| a.max(v.abs()));
 
         let mut gelu = vec![f32::NAN; len];
-        l.forward_with(&case.x, case.m, &mut gelu, &pool, Epilogue::Gelu);
+        l.run(
+            Input::Rows(&case.x),
+            Output::Rows(&mut gelu),
+            Epilogue::Gelu,
+            &pool,
+        );
         for (i, (&g, &s)) in gelu.iter().zip(&stored).enumerate() {
             assert_eq!(
                 g.to_bits(),
@@ -483,7 +533,12 @@ fn check_epilogues(kernel: Kernel) -> bool {
 
         let resid = residual(len);
         let mut add = resid.clone();
-        l.forward_with(&case.x, case.m, &mut add, &pool, Epilogue::AddTo);
+        l.run(
+            Input::Rows(&case.x),
+            Output::Rows(&mut add),
+            Epilogue::AddTo,
+            &pool,
+        );
         for (i, (&a, (&r, &s))) in add.iter().zip(resid.iter().zip(&stored)).enumerate() {
             assert_eq!(
                 a.to_bits(),
@@ -538,7 +593,7 @@ fn epilogues_do_not_depend_on_thread_count() {
                 .iter()
                 .map(|p| {
                     let mut out = residual(case.m * case.n);
-                    l.forward_with(&case.x, case.m, &mut out, p, epi);
+                    l.run(Input::Rows(&case.x), Output::Rows(&mut out), epi, p);
                     out
                 })
                 .collect();
@@ -581,8 +636,8 @@ fn same_bits(a: &[f32], b: &[f32]) -> bool {
 }
 
 /// A layer's output staged as the next layer's input
-/// (`forward_staged` -> `forward_from_staged`, `stage`, and `stage_with` ->
-/// `forward_staged_from`) gives the next
+/// (`Output::Staged` -> `Input::Staged`, rows staged by `Input::Fill`, and
+/// `Input::Fill` -> `Output::Staged`) gives the next
 /// layer bit for bit the numbers of the plain f32 path, for every kernel:
 /// odd row counts (padding rows of a tile), widths that are not multiples
 /// of 32 (padding columns of a k-block), several row blocks.
@@ -613,37 +668,63 @@ fn staged_inputs_equal_the_f32_path() {
             };
             for epi in [Epilogue::Store, Epilogue::Gelu] {
                 let mut hidden = vec![0.0f32; m * n];
-                up.forward_with(&x, m, &mut hidden, &pool, epi);
+                up.run(Input::Rows(&x), Output::Rows(&mut hidden), epi, &pool);
                 let mut want = vec![0.0f32; m * n2];
-                down.forward(&hidden, m, &mut want, &pool);
+                down.run(
+                    Input::Rows(&hidden),
+                    Output::Rows(&mut want),
+                    Epilogue::Store,
+                    &pool,
+                );
 
                 // What the down projection computes from a staged input.
                 let down_of = |staged: &mgdt_kernels::Staged| {
                     let mut out = vec![f32::NAN; m * n2];
-                    down.forward_from_staged(staged, &mut out, &pool, Epilogue::Store);
+                    let rows = Output::Rows(&mut out);
+                    down.run(Input::Staged(staged), rows, Epilogue::Store, &pool);
                     out
                 };
                 let case = format!("{kernel} m={m} k={k} n={n} {epi:?}");
 
-                up.forward_staged(&x, m, &down, &mut staged, &pool, epi);
+                let hidden_out = Output::Staged {
+                    next: &down,
+                    staged: &mut staged,
+                };
+                up.run(Input::Rows(&x), hidden_out, epi, &pool);
                 assert_eq!((staged.rows(), staged.width()), (m, n));
                 let ok = same_bits(&want, &down_of(&staged));
                 assert!(ok, "{case}: staged output differs");
 
-                down.stage(&hidden, m, &mut staged, &pool);
+                let mut got = vec![f32::NAN; m * n2];
+                let fill =
+                    |i: usize, row: &mut [f32]| row.copy_from_slice(&hidden[i * n..(i + 1) * n]);
+                let input = Input::Fill {
+                    rows: m,
+                    fill: &fill,
+                    staged: &mut staged,
+                };
+                down.run(input, Output::Rows(&mut got), Epilogue::Store, &pool);
+                assert!(same_bits(&want, &got), "{case}: Fill input differs");
                 let ok = same_bits(&want, &down_of(&staged));
-                assert!(ok, "{case}: stage() input differs");
+                assert!(ok, "{case}: the input Fill staged differs");
 
-                // The input staged row by row (stage_with), then the whole
-                // MLP from staged input to staged hidden layer.
+                // The input staged row by row (Fill), then the whole MLP
+                // from staged input to staged hidden layer.
                 let mut x_staged = mgdt_kernels::Staged::default();
-                up.stage_with(m, &mut x_staged, &pool, &|i, row| {
-                    row.copy_from_slice(&x[i * k..(i + 1) * k])
-                });
+                let fill = |i: usize, row: &mut [f32]| row.copy_from_slice(&x[i * k..(i + 1) * k]);
+                let input = Input::Fill {
+                    rows: m,
+                    fill: &fill,
+                    staged: &mut x_staged,
+                };
+                let hidden_out = Output::Staged {
+                    next: &down,
+                    staged: &mut staged,
+                };
+                up.run(input, hidden_out, epi, &pool);
                 assert_eq!((x_staged.rows(), x_staged.width()), (m, k));
-                up.forward_staged_from(&x_staged, &down, &mut staged, &pool, epi);
                 let ok = same_bits(&want, &down_of(&staged));
-                assert!(ok, "{case}: stage_with + forward_staged_from differs");
+                assert!(ok, "{case}: Fill -> Staged output differs");
             }
         }
     }
@@ -656,5 +737,9 @@ fn staging_for_a_layer_of_another_width_panics() {
     let up = PackedLinear::new(&[0.0; 8], None, 2, 4, Precision::Bf16);
     let down = PackedLinear::new(&[0.0; 16], None, 8, 2, Precision::Bf16);
     let mut staged = mgdt_kernels::Staged::default();
-    up.forward_staged(&[1.0, 2.0], 1, &down, &mut staged, &pool, Epilogue::Store);
+    let out = Output::Staged {
+        next: &down,
+        staged: &mut staged,
+    };
+    up.run(Input::Rows(&[1.0, 2.0]), out, Epilogue::Store, &pool);
 }

@@ -130,14 +130,6 @@ impl Config {
         }
     }
 
-    /// Parameter count implied by the config.
-    pub fn num_parameters(&self) -> usize {
-        crate::weights::expected_shapes(self)
-            .iter()
-            .map(|(_, s)| s.iter().product::<usize>())
-            .sum()
-    }
-
     /// Checks the internal consistency of the config.
     pub fn validate(&self) -> Result<()> {
         let positive = [
@@ -276,9 +268,6 @@ mod tests {
         assert_eq!(c.num_patches(), 36);
         assert_eq!(c.num_tokens(), 156);
         assert_eq!(c.attn_size(), 1280);
-        // mgdt-200m-params.tsv: 197,638,542 parameters in 175 arrays.
-        assert_eq!(c.num_parameters(), 197_638_542);
-        assert_eq!(crate::weights::expected_shapes(&c).len(), 175);
     }
 
     #[test]

@@ -80,6 +80,17 @@ pub fn expected_shapes(c: &Config) -> Vec<(String, Vec<usize>)> {
     v
 }
 
+impl Config {
+    /// Parameter count implied by the config (here, next to the parameter
+    /// list it counts, so that the config does not depend on the weights).
+    pub fn num_parameters(&self) -> usize {
+        expected_shapes(self)
+            .iter()
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum()
+    }
+}
+
 /// The parameters of one model, checked against its config.
 #[derive(Debug, Clone)]
 pub struct Weights {
@@ -240,5 +251,18 @@ impl Weights {
                 .map(|(_, s)| s)
                 .unwrap_or_default(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn released_parameter_count_follows_the_spec() {
+        let c = Config::released();
+        // mgdt-200m-params.tsv: 197,638,542 parameters in 175 arrays.
+        assert_eq!(c.num_parameters(), 197_638_542);
+        assert_eq!(expected_shapes(&c).len(), 175);
     }
 }

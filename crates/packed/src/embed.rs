@@ -2,6 +2,7 @@
 
 use mgdt::model::extract_patches;
 use mgdt::{Config, Error, Inputs, Result, Token};
+use mgdt_kernels::{Epilogue, Input, Output};
 
 use crate::model::PackedModel;
 use crate::workspace::grow;
@@ -45,8 +46,9 @@ impl PackedModel {
             extract_patches(c, frames, patches);
             let n = batch * nt * p;
             grow(projected, n * d);
+            let out = Output::Rows(&mut projected[..n * d]);
             tab.image_emb
-                .forward(patches, n, &mut projected[..n * d], &self.pool);
+                .run(Input::Rows(patches), out, Epilogue::Store, &self.pool);
         }
         for w in 0..batch {
             for (i, &s) in slots.iter().enumerate() {

@@ -20,7 +20,8 @@ use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use mgdt::{Error, Inputs, Outputs, Result};
-use mgdt_kernels::PackedLinear;
+use mgdt_kernels::Epilogue::Store;
+use mgdt_kernels::{Input, Output, PackedLinear};
 
 use crate::cache::{FirstPass, PrefixCache};
 use crate::model::PackedModel;
@@ -60,7 +61,7 @@ impl PackedModel {
                 .collect();
             let n = layer.n();
             let mut v = vec![0f32; b * t * n];
-            layer.forward(&rows, b * t, &mut v, &self.pool);
+            layer.run(Input::Rows(&rows), Output::Rows(&mut v), Store, &self.pool);
             Ok(Tensor::from_vec(v, (b, t, n), &Device::Cpu)?)
         };
         Ok(Outputs {
@@ -186,7 +187,7 @@ impl PackedModel {
     fn head_logits(&self, head: &PackedLinear, batch: usize, h: &[f32]) -> Result<Tensor> {
         let n = head.n();
         let mut out = vec![0f32; batch * n];
-        head.forward(h, batch, &mut out, &self.pool);
+        head.run(Input::Rows(h), Output::Rows(&mut out), Store, &self.pool);
         Ok(Tensor::from_vec(out, (batch, n), &Device::Cpu)?)
     }
 

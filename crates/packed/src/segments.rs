@@ -9,7 +9,7 @@ use std::sync::Arc;
 
 use mgdt::{Error, Inputs, Result};
 use mgdt_kernels::Epilogue::{AddTo, Gelu, Store};
-use mgdt_kernels::{attention, AttentionJob, AttentionMask, HeadRows, Precision};
+use mgdt_kernels::{attention, AttentionJob, AttentionMask, HeadRows, Input, Output, Precision};
 
 use crate::cache::PrefixCache;
 use crate::embed::RowLayout;
@@ -165,11 +165,14 @@ impl PackedModel {
             // The first LayerNorm goes straight into the query and
             // key-value matmuls' input layout, row tile by row tile.
             let ln_1 = norm_rows(&ws.h[..m * d], d, block.ln_1.kernel());
-            block.kv.stage_with(m, &mut ws.x_staged, pool, &ln_1);
+            let input = Input::Fill {
+                rows: m,
+                fill: &ln_1,
+                staged: &mut ws.x_staged,
+            };
+            let kv = Output::Rows(&mut ws.kv[..m * 2 * a]);
+            block.kv.run(input, kv, Store, pool);
             drop(ln_1);
-            block
-                .kv
-                .forward_from_staged(&ws.x_staged, &mut ws.kv[..m * 2 * a], pool, Store);
             for (s, seg) in segs.iter().enumerate() {
                 if !seg.keep_kv {
                     continue;
@@ -191,14 +194,16 @@ impl PackedModel {
                     .ln_1
                     .kernel()
                     .rows(pool, &ws.h_out[..r * d], &mut ws.x_out[..r * d]);
+                let (x, q) = (&ws.x_out[..r * d], &mut ws.q[..r * a]);
                 block
                     .query
-                    .forward(&ws.x_out[..r * d], r, &mut ws.q[..r * a], pool);
+                    .run(Input::Rows(x), Output::Rows(q), Store, pool);
                 r
             } else {
+                let (x, q) = (&ws.x_staged, &mut ws.q[..m * a]);
                 block
                     .query
-                    .forward_from_staged(&ws.x_staged, &mut ws.q[..m * a], pool, Store);
+                    .run(Input::Staged(x), Output::Rows(q), Store, pool);
                 m
             };
             let mut jobs = Vec::with_capacity(batch * segs.len() * nh);
@@ -259,20 +264,26 @@ impl PackedModel {
             } else {
                 (&mut ws.h, m)
             };
+            let (x, out) = (&ws.attn[..rows * a], &mut h[..rows * d]);
             block
                 .out
-                .forward_with(&ws.attn[..rows * a], rows, &mut h[..rows * d], pool, AddTo);
+                .run(Input::Rows(x), Output::Rows(out), AddTo, pool);
             // The second LayerNorm straight into the up projection's input
             // layout (the first one's buffer: its matmuls are done).
             let ln_2 = norm_rows(&h[..rows * d], d, block.ln_2.kernel());
-            block.up.stage_with(rows, &mut ws.x_staged, pool, &ln_2);
+            let input = Input::Fill {
+                rows,
+                fill: &ln_2,
+                staged: &mut ws.x_staged,
+            };
+            let hidden = Output::Staged {
+                next: &block.down,
+                staged: &mut ws.hidden,
+            };
+            block.up.run(input, hidden, Gelu, pool);
             drop(ln_2);
-            block
-                .up
-                .forward_staged_from(&ws.x_staged, &block.down, &mut ws.hidden, pool, Gelu);
-            block
-                .down
-                .forward_from_staged(&ws.hidden, &mut h[..rows * d], pool, AddTo);
+            let out = Output::Rows(&mut h[..rows * d]);
+            block.down.run(Input::Staged(&ws.hidden), out, AddTo, pool);
         }
         self.ln_f
             .kernel()

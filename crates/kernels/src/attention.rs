@@ -52,7 +52,7 @@ impl AttentionMask {
     /// If `allowed` is not whole rows of `keys` values.
     pub fn new(allowed: &[bool], keys: usize) -> Self {
         assert!(
-            keys > 0 && allowed.len() % keys == 0,
+            keys > 0 && allowed.len().is_multiple_of(keys),
             "AttentionMask::new: {} values are not rows of {keys} keys",
             allowed.len()
         );
@@ -193,7 +193,7 @@ pub fn attention(
         );
         job.q.check(key_size, "query");
         assert!(
-            job.out_col % key_size == 0
+            job.out_col.is_multiple_of(key_size)
                 && job.out_col + key_size <= out_stride
                 && (nq == 0 || (job.out_row + nq) * out_stride <= out.len()),
             "attention: output rows {}..{} at column {} outside {} rows of {out_stride}",

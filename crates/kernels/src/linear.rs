@@ -209,7 +209,7 @@ impl PackedLinear {
             Input::Rows(x) => {
                 let k = self.k;
                 assert!(
-                    x.len() % k == 0,
+                    x.len().is_multiple_of(k),
                     "PackedLinear::run input: {} values are not rows of k = {k}",
                     x.len()
                 );

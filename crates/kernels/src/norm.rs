@@ -172,7 +172,7 @@ impl LayerNorm<'_> {
         let d = self.scale.len();
         self.check(d, d);
         assert!(
-            x.len() == out.len() && x.len() % d.max(1) == 0,
+            x.len() == out.len() && x.len().is_multiple_of(d.max(1)),
             "LayerNorm::rows: {} input and {} output values for rows of {d}",
             x.len(),
             out.len()

@@ -22,8 +22,8 @@ pub struct Engine {
 /// The model an engine runs: the packed engine, or the candle reference,
 /// on which each policy pass is a full forward pass read at the rows it needs.
 enum Model {
-    Reference(MultiGameDecisionTransformer),
-    Packed(PackedModel),
+    Reference(Box<MultiGameDecisionTransformer>),
+    Packed(Box<PackedModel>),
 }
 
 impl std::fmt::Debug for Engine {
@@ -68,9 +68,11 @@ impl Engine {
             )));
         }
         let model = match backend {
-            MatmulBackend::Candle => Model::Reference(MultiGameDecisionTransformer::new(weights)?),
+            MatmulBackend::Candle => {
+                Model::Reference(Box::new(MultiGameDecisionTransformer::new(weights)?))
+            }
             MatmulBackend::Packed { precision, threads } => {
-                Model::Packed(PackedModel::new(weights, precision, threads)?)
+                Model::Packed(Box::new(PackedModel::new(weights, precision, threads)?))
             }
         };
         Ok(Self {
@@ -96,7 +98,7 @@ impl Engine {
     /// on the candle reference.
     pub fn packed(&self) -> Option<&PackedModel> {
         match &*self.model {
-            Model::Packed(m) => Some(m),
+            Model::Packed(m) => Some(m.as_ref()),
             Model::Reference(_) => None,
         }
     }

@@ -16,8 +16,8 @@ const TOLERANCE: f32 = 1e-4;
 
 /// The candle reference or the packed engine.
 enum Model {
-    Reference(MultiGameDecisionTransformer),
-    Packed(PackedModel),
+    Reference(Box<MultiGameDecisionTransformer>),
+    Packed(Box<PackedModel>),
 }
 
 impl Model {
@@ -67,12 +67,12 @@ fn load(name: &str, backend: MatmulBackend) -> Case {
     let dir = fixture(name);
     let weights = Weights::load(dir.join("model.safetensors")).expect("fixture weights load");
     let model = match backend {
-        MatmulBackend::Candle => {
-            Model::Reference(MultiGameDecisionTransformer::new(&weights).unwrap())
-        }
-        MatmulBackend::Packed { precision, threads } => {
-            Model::Packed(PackedModel::new(&weights, precision, threads).unwrap())
-        }
+        MatmulBackend::Candle => Model::Reference(Box::new(
+            MultiGameDecisionTransformer::new(&weights).unwrap(),
+        )),
+        MatmulBackend::Packed { precision, threads } => Model::Packed(Box::new(
+            PackedModel::new(&weights, precision, threads).unwrap(),
+        )),
     };
     let cases = read(&dir.join("cases.safetensors"));
     let obs = &cases["observations"];
@@ -208,7 +208,8 @@ fn policy_passes_match_reference_other_shapes() {
 /// reference's action logits and, for the next window's timestep-0 frame,
 /// the reference's return logits; split + concat of cached passes changes nothing.
 fn check_fused_pass(name: &str) {
-    for backend in [PACKED] {
+    {
+        let backend = PACKED;
         let case = load(name, backend);
         let model = case.model.packed();
         let c = model.config().clone();
@@ -256,7 +257,8 @@ fn fused_pass_matches_reference_other_shapes() {
 /// not a panic or a silent mix of windows.
 #[test]
 fn second_pass_rejects_a_first_pass_of_another_batch() {
-    for backend in [PACKED] {
+    {
+        let backend = PACKED;
         let case = load("tiny", backend);
         let model = case.model.packed();
         let b = case.batch;

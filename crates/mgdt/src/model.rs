@@ -536,7 +536,7 @@ impl MultiGameDecisionTransformer {
 
 /// Flattens each frame of `observations` into row-major patches of `[kh,
 /// kw, c]` values scaled by 1/255, into `out` (cleared first): the input
-/// rows of the patch projection, in [`Token::Patch`] order.
+/// rows of the patch projection, in [`crate::Token::Patch`] order.
 pub fn extract_patches(c: &Config, observations: &[u8], out: &mut Vec<f32>) {
     let (h, w, ch, ps) = (
         c.image_height,

@@ -18,7 +18,9 @@
 use std::time::Instant;
 
 use mgdt_kernels::int8::{Int8Kernel, QuantLinear};
-use mgdt_kernels::{cpu_features, gelu_tanh, Epilogue, PackedLinear, Pool, Precision};
+use mgdt_kernels::{
+    cpu_features, gelu_tanh, Epilogue, Input, Output, PackedLinear, Pool, Precision,
+};
 
 const LAYERS: usize = 10;
 const SHAPES: [(usize, usize); 4] = [(1280, 3840), (1280, 1280), (1280, 5120), (5120, 1280)];
@@ -93,7 +95,7 @@ fn bench(kernel: Int8Kernel, ms: &[usize], reps: &dyn Fn(usize) -> usize, pool: 
             for l in &f32_layers {
                 let x = if l.k() == 1280 { &xs[0] } else { &xs[1] };
                 let o = &mut out[..m * l.n()];
-                l.forward_with(x, m, o, pool, Epilogue::Store);
+                l.run(Input::Rows(&x[..m * l.k()]), Output::Rows(o), Epilogue::Store, pool);
                 std::hint::black_box(&o);
             }
         };
@@ -142,7 +144,7 @@ fn errors(w: &[f32], k: usize, n: usize, x: &[f32], m: usize, pool: &Pool) -> (f
     let exact = PackedLinear::new(w, None, k, n, Precision::F32);
     let int8 = QuantLinear::new(w, None, k, n);
     let (mut y, mut y8) = (vec![0.0f32; m * n], vec![0.0f32; m * n]);
-    exact.forward_with(x, m, &mut y, pool, Epilogue::Store);
+    exact.run(Input::Rows(&x[..m * k]), Output::Rows(&mut y), Epilogue::Store, pool);
     int8.forward(x, m, &mut y8, pool, Epilogue::Store);
     let (mut num, mut den, mut worst) = (0f64, 0f64, 0f64);
     for (&a, &b) in y.iter().zip(&y8) {

@@ -487,7 +487,7 @@ impl QuantLinear {
     /// each row is quantized with [`quantize_row`] (scale `s_i`), the
     /// products are summed exactly in i32 (`acc[i, j]`), and the f32 value
     /// `acc[i, j] as f32 * (s_i * t_j) + b[j]` (`t_j` the column scale) is
-    /// finished by `epi` exactly as in [`crate::PackedLinear::forward_with`].
+    /// finished by `epi` exactly as in [`crate::PackedLinear::run`].
     /// Results do not depend on the kernel or the thread count.
     ///
     /// # Panics

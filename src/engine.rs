@@ -6,11 +6,10 @@ use std::sync::Arc;
 use mgdt::{Config, Inputs, MatmulBackend, MultiGameDecisionTransformer, Weights};
 use mgdt_packed::{FirstPass, Kernel, PackedModel};
 use rollout::games::{self, Game};
-use rollout::preprocess::Preprocessor;
 use rollout::window::Window;
 
-use crate::agent::{Action, Agent, AgentSpec, Decision, Observation, PolicyState};
 use crate::error::{Error, Result};
+use crate::policy::{Action, AgentSpec, Decision, PolicyState};
 
 /// The loaded model, shared by any number of agents (`Clone` is cheap: an
 /// `Arc`; `Send + Sync`).
@@ -121,7 +120,7 @@ impl Engine {
         Ok(games::lookup(name)?)
     }
 
-    /// A fresh policy state for `spec` (what [`Agent`] and the rollout agent
+    /// A fresh policy state for `spec` (what [`Agent`](crate::Agent) and the rollout agent
     /// hold; with [`Self::decide`], for loops that keep their own windows,
     /// such as `mgdt-bench`'s timed steps).
     pub fn policy_state(&self, spec: &AgentSpec) -> Result<PolicyState> {
@@ -130,51 +129,11 @@ impl Engine {
         Ok(PolicyState::new(game, strategy, spec.seed, spec.sampling))
     }
 
-    /// A new agent.
-    pub fn agent(&self, spec: AgentSpec) -> Result<Agent> {
-        Ok(Agent {
-            state: self.policy_state(&spec)?,
-            window: Window::new(self.config().window)?,
-            preprocessor: Preprocessor::new(spec.jpeg)?,
-            engine: self.clone(),
-            last: None,
-            started: false,
-        })
-    }
-
-    /// Steps many agents with one model call per pass: `observations[i]` goes
-    /// to `agents[i]`.
-    pub fn step_batch(
-        &self,
-        agents: &mut [&mut Agent],
-        observations: &[Observation<'_>],
-    ) -> Result<Vec<Action>> {
-        if agents.len() != observations.len() {
-            return Err(Error::Usage(format!(
-                "step_batch got {} agents but {} observations",
-                agents.len(),
-                observations.len()
-            )));
-        }
-        for (a, o) in agents.iter_mut().zip(observations) {
-            a.prepare(*o)?;
-        }
-        let (windows, mut states): (Vec<&Window>, Vec<&mut PolicyState>) =
-            agents.iter_mut().map(|a| (&a.window, &mut a.state)).unzip();
-        let decisions = self.decide(&windows, &mut states)?;
-        let mut actions = Vec::with_capacity(decisions.len());
-        for (a, d) in agents.iter_mut().zip(decisions) {
-            actions.push(d.action);
-            a.last = Some(d);
-        }
-        Ok(actions)
-    }
-
     /// The reference's action pick for a batch of windows, one model call
     /// per pass: the return logits of timestep 0 (all returns zero), a target
     /// return from each state's strategy, then the last timestep's action
     /// logits with that return in timestep 0, and the top-percentile action
-    /// draw. `states[i]` belongs to `windows[i]`. [`Self::step_batch`] is
+    /// draw. `states[i]` belongs to `windows[i]`. [`Engine::step_batch`](crate::Engine::step_batch) is
     /// this plus the agents' preprocessing; `mgdt-bench` times this call.
     pub fn decide(
         &self,

@@ -11,9 +11,9 @@ use rand_chacha::ChaCha8Rng;
 use rollout::env::splitmix64;
 use rollout::runner::{EpisodeStart, StepView};
 
-use crate::agent::{Decision, PolicyState, Sampling, StrategySpec};
 use crate::engine::Engine;
 use crate::error::{Error, Result};
+use crate::policy::{Decision, PolicyState, Sampling, StrategySpec};
 
 /// Receives one trace record per agent step, after the environment step.
 pub type TraceSink = Box<dyn FnMut(&TraceRecord) -> std::io::Result<()> + Send>;
@@ -64,6 +64,12 @@ pub struct EvalAgent<H: StepHook = ()> {
 }
 
 impl EvalAgent<()> {
+    /// The seed of an episode's draws.
+    pub fn episode_rng_seed(run_seed: u64, episode_index: u64) -> u64 {
+        // A different mix than the emulator's seed, so the two streams are unrelated.
+        splitmix64(splitmix64(run_seed ^ 0x6d74_726f_6167_656e) ^ episode_index)
+    }
+
     /// An agent playing every episode with `strategy`; `run_seed` is the run's seed.
     pub fn new(engine: Engine, strategy: StrategySpec, sampling: Sampling, run_seed: u64) -> Self {
         Self::with_choice(
@@ -149,15 +155,9 @@ impl<H: StepHook> EvalAgent<H> {
         &self.last_decisions
     }
 
-    /// The seed of an episode's draws.
-    pub fn episode_rng_seed(run_seed: u64, episode_index: u64) -> u64 {
-        // A different mix than the emulator's seed, so the two streams are unrelated.
-        splitmix64(splitmix64(run_seed ^ 0x6d74_726f_6167_656e) ^ episode_index)
-    }
-
     /// A fresh slot for the episode `info` starts.
     fn new_slot(&self, info: &EpisodeStart) -> Result<Slot> {
-        let seed = Self::episode_rng_seed(self.run_seed, info.episode_index);
+        let seed = EvalAgent::episode_rng_seed(self.run_seed, info.episode_index);
         let strategy = (self.choice)(info)?.build(info.game, self.engine.return_grid())?;
         let mut state = PolicyState::new(info.game, strategy, seed, self.sampling);
         state.reset(Some(seed));

@@ -36,15 +36,16 @@ pub mod agent;
 pub mod engine;
 pub mod error;
 pub mod eval;
+pub mod policy;
 
-pub use agent::{
-    Action, Agent, AgentSpec, Decision, Frame, Observation, PolicyState, Sampling, StrategyFactory,
-    StrategySpec,
-};
+pub use agent::{Agent, Frame, Observation};
 pub use engine::Engine;
 pub use error::{Error, Result};
 pub use eval::{EvalAgent, StepHook, StrategyChoice, TraceSink};
 pub use mtro::StrategyKind;
+pub use policy::{
+    Action, AgentSpec, Decision, PolicyState, Sampling, StrategyFactory, StrategySpec,
+};
 
 pub use mgdt;
 pub use mgdt_packed;

@@ -246,7 +246,7 @@ fn play_episode(agent: &mut Agent, reset_to: Option<(u64, u64)>, steps: usize) -
 #[test]
 fn reset_episode_makes_episode_k_reproducible() {
     let e = engine();
-    let spec = AgentSpec::new("Breakout", StrategySpec::named("mgdt")).with_seed(9);
+    let spec = AgentSpec::new("Breakout", StrategySpec::builtin(StrategyKind::Mgdt)).with_seed(9);
     let (seed, k, steps) = (42u64, 2u64, 12);
     let mut a = e.agent(spec.clone()).unwrap();
     let mut b = e.agent(spec.clone()).unwrap();

@@ -95,7 +95,12 @@ fn bench(kernel: Int8Kernel, ms: &[usize], reps: &dyn Fn(usize) -> usize, pool: 
             for l in &f32_layers {
                 let x = if l.k() == 1280 { &xs[0] } else { &xs[1] };
                 let o = &mut out[..m * l.n()];
-                l.run(Input::Rows(&x[..m * l.k()]), Output::Rows(o), Epilogue::Store, pool);
+                l.run(
+                    Input::Rows(&x[..m * l.k()]),
+                    Output::Rows(o),
+                    Epilogue::Store,
+                    pool,
+                );
                 std::hint::black_box(&o);
             }
         };
@@ -144,7 +149,12 @@ fn errors(w: &[f32], k: usize, n: usize, x: &[f32], m: usize, pool: &Pool) -> (f
     let exact = PackedLinear::new(w, None, k, n, Precision::F32);
     let int8 = QuantLinear::new(w, None, k, n);
     let (mut y, mut y8) = (vec![0.0f32; m * n], vec![0.0f32; m * n]);
-    exact.run(Input::Rows(&x[..m * k]), Output::Rows(&mut y), Epilogue::Store, pool);
+    exact.run(
+        Input::Rows(&x[..m * k]),
+        Output::Rows(&mut y),
+        Epilogue::Store,
+        pool,
+    );
     int8.forward(x, m, &mut y8, pool, Epilogue::Store);
     let (mut num, mut den, mut worst) = (0f64, 0f64, 0f64);
     for (&a, &b) in y.iter().zip(&y8) {

@@ -764,7 +764,7 @@ where
                 start_slots(&freed, &mut live, &mut pending, agent)?;
             }
             batched_steps += 1;
-            if cfg.snapshot_every > 0 && batched_steps % cfg.snapshot_every == 0 {
+            if cfg.snapshot_every > 0 && batched_steps.is_multiple_of(cfg.snapshot_every) {
                 snapshot(&live, agent, &mut on_event)?;
             }
         }

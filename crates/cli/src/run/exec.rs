@@ -195,8 +195,10 @@ pub fn plan(args: &RunArgs) -> Result<Plan> {
         None => format!("random {}", args.random_size.name()),
     };
     let stats = load_stats(args, &games, &strategies)?;
-    let offline: HashMap<&'static str, Vec<u64>> =
-        stats.iter().map(|(g, (_, s, _))| (*g, s.n.clone())).collect();
+    let offline: HashMap<&'static str, Vec<u64>> = stats
+        .iter()
+        .map(|(g, (_, s, _))| (*g, s.n.clone()))
+        .collect();
     let mut specs = HashMap::new();
     for g in &games {
         for &k in &strategies {
@@ -474,7 +476,8 @@ impl StepHook for RunHook {
             );
         }
         if let (Some(a), Some(k)) = (d.target.alpha, d.target.kl) {
-            self.barp.insert((v.game.name, v.tag, v.episode_index), (a, k));
+            self.barp
+                .insert((v.game.name, v.tag, v.episode_index), (a, k));
         }
         if let Some(t) = self.targets.get_mut(&key) {
             t.push(v.episode_index, v.step, &d.target, d.target_return);

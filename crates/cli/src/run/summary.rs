@@ -976,6 +976,7 @@ mod tests {
                 random_size: Some("tiny".into()),
                 random_seed: Some(0),
                 config: mgdt::Config::tiny(),
+                header_sha256: None,
             },
             strategy_params: mtro::StrategyParams::default(),
             action_inv_temp: 1.0,

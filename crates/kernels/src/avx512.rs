@@ -38,6 +38,7 @@ use crate::bf16::round_to_bf16;
 use crate::kind::Epilogue;
 #[cfg(target_arch = "x86_64")]
 use crate::pool::wait_until;
+#[cfg(target_arch = "x86_64")]
 use crate::pool::Pool;
 #[cfg(target_arch = "x86_64")]
 use crate::scratch::AVec;

@@ -3,13 +3,56 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use mgdt::{Config, Inputs, MatmulBackend, MultiGameDecisionTransformer, Weights};
-use mgdt_packed::{FirstPass, Kernel, PackedModel};
+use mgdt::{Config, Inputs, MultiGameDecisionTransformer, Weights};
+use mgdt_packed::{FirstPass, Kernel, PackedModel, Precision};
 use rollout::games::{self, Game};
 use rollout::window::Window;
 
 use crate::error::{Error, Result};
 use crate::policy::{Action, AgentSpec, Decision, PolicyState};
+
+/// Which implementation runs the model: the candle reference
+/// ([`MultiGameDecisionTransformer`]) or the packed engine
+/// ([`PackedModel`]). The choice lives here, in the crate that holds both,
+/// so that `mgdt` stays the candle model alone.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MatmulBackend {
+    /// candle's own matmul on the weights as stored (the plain reference
+    /// path: each policy pass is a full forward read at the rows it needs).
+    Candle,
+    /// The weights packed once at load for the `mgdt-kernels` kernels:
+    /// `F32` is exact (AMX on operands split into three bf16 parts where
+    /// the CPU has AMX, else AVX-512, else AVX2 + FMA, else a portable
+    /// kernel), `Bf16` is the fast mode (bf16 weights and activations, f32
+    /// accumulation; AMX where the CPU has it). On AMX the agent step's
+    /// attention (the policy passes) multiplies in bf16 too: queries,
+    /// keys, softmax weights and values rounded, the softmax in f32;
+    /// without AMX it stays f32.
+    Packed {
+        /// Arithmetic of the matmuls.
+        precision: Precision,
+        /// Worker threads (0: one per available core).
+        threads: usize,
+    },
+}
+
+impl MatmulBackend {
+    /// The exact packed backend on every core.
+    ///
+    /// ```
+    /// use mtro_engine::{MatmulBackend, Precision};
+    /// assert_eq!(
+    ///     MatmulBackend::exact(),
+    ///     MatmulBackend::Packed { precision: Precision::F32, threads: 0 }
+    /// );
+    /// ```
+    pub fn exact() -> Self {
+        MatmulBackend::Packed {
+            precision: Precision::F32,
+            threads: 0,
+        }
+    }
+}
 
 /// The loaded model, shared by any number of agents (`Clone` is cheap: an
 /// `Arc`; `Send + Sync`).

@@ -39,9 +39,10 @@ pub mod eval;
 pub mod policy;
 
 pub use agent::{Agent, Frame, Observation};
-pub use engine::Engine;
+pub use engine::{Engine, MatmulBackend};
 pub use error::{Error, Result};
 pub use eval::{EvalAgent, StepHook, StrategyChoice, TraceSink};
+pub use mgdt_packed::Precision;
 pub use mtro::StrategyKind;
 pub use policy::{
     Action, AgentSpec, Decision, PolicyState, Sampling, StrategyFactory, StrategySpec,

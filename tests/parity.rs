@@ -11,8 +11,9 @@
 mod common;
 
 use common::{fixture, max_abs_diff, read};
-use mgdt::{Inputs, MatmulBackend, MultiGameDecisionTransformer, Outputs, Precision, Weights};
+use mgdt::{Inputs, MultiGameDecisionTransformer, Outputs, Weights};
 use mtro_engine::mgdt_packed::{FirstPass, PackedModel};
+use mtro_engine::{MatmulBackend, Precision};
 
 const TOLERANCE: f32 = 1e-4;
 

@@ -14,9 +14,10 @@
 //!   one struct per Haiku module ([`Embeddings`], [`Block`] = [`LayerNorm`] +
 //!   [`Attention`] + [`Mlp`], [`Linear`]).
 //!
-//! The engine's fast path, on packed kernels, is the crate `mgdt-packed`;
-//! [`MatmulBackend`] names the choice. f32 is the exact mode: the parity
-//! tests hold both to the NumPy reference in `tools/reference/` within 1e-4.
+//! The engine's fast path, on packed kernels, is the crate `mgdt-packed`
+//! (crate `mtro-engine`'s `MatmulBackend` names the choice). This crate
+//! depends on candle alone. The parity tests hold both paths to the NumPy
+//! reference in `tools/reference/` within 1e-4.
 //!
 //! ```
 //! use mgdt::{Config, Weights, MultiGameDecisionTransformer};
@@ -26,14 +27,14 @@
 //! # Ok::<(), mgdt::Error>(())
 //! ```
 
-pub mod backend;
+#![forbid(unsafe_code)]
+
 pub mod config;
 pub mod error;
 pub mod layout;
 pub mod model;
 pub mod weights;
 
-pub use backend::{MatmulBackend, Precision};
 pub use config::Config;
 pub use error::{Error, Result};
 pub use layout::{Token, TokenLayout};

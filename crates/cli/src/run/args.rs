@@ -113,12 +113,12 @@ impl Precision {
     }
 
     /// The model backend for this precision, with `threads` matmul threads (0: all cores).
-    pub fn backend(self, threads: usize) -> mgdt::MatmulBackend {
+    pub fn backend(self, threads: usize) -> mtro_engine::MatmulBackend {
         let precision = match self {
-            Precision::F32 => mgdt::Precision::F32,
-            Precision::Bf16 => mgdt::Precision::Bf16,
+            Precision::F32 => mtro_engine::Precision::F32,
+            Precision::Bf16 => mtro_engine::Precision::Bf16,
         };
-        mgdt::MatmulBackend::Packed { precision, threads }
+        mtro_engine::MatmulBackend::Packed { precision, threads }
     }
 }
 

@@ -8,10 +8,12 @@
 
 use std::time::Instant;
 
-use mgdt::{Config, MatmulBackend, Precision};
+use mgdt::Config;
 use mtro_engine::mgdt_packed::PackedModel;
 use mtro_engine::rollout::window::Window;
-use mtro_engine::{AgentSpec, Engine, PolicyState, StrategyKind, StrategySpec};
+use mtro_engine::{
+    AgentSpec, Engine, MatmulBackend, PolicyState, Precision, StrategyKind, StrategySpec,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -752,10 +752,11 @@ fn mixed_batches_do_not_change_episodes() {
 }
 
 /// A run killed with SIGKILL at random moments and resumed several times
-/// writes the same episodes (scores, steps, frames, lives, fallbacks) and
-/// the same trace lines as one uninterrupted run: every in-flight episode
-/// continues from its last snapshot, emulator, window, strategy state and
-/// random draws included.
+/// writes the same episodes (scores, steps, frames, lives, fallbacks), the
+/// same trace lines and the same recordings (GIFs, model-frame PNGs) as one
+/// uninterrupted run: every in-flight episode continues from its last
+/// snapshot, emulator, sticky-action draws, window, strategy state, random
+/// draws and recordings included.
 #[test]
 fn sigkill_and_resume_equal_an_uninterrupted_run() {
     let d = tempfile::tempdir().unwrap();
@@ -777,6 +778,11 @@ fn sigkill_and_resume_equal_an_uninterrupted_run() {
             "7",
             "--seed",
             "4",
+            "--sticky-actions",
+            "--record",
+            "1",
+            "--dump-frames",
+            "1",
             "--stats",
         ]
         .iter()
@@ -843,6 +849,35 @@ fn sigkill_and_resume_equal_an_uninterrupted_run() {
         "the trace of the killed and resumed run differs"
     );
     same_summary(&whole.join("summary.json"), &cut.join("summary.json"));
+    let (a, b) = (media_files(&whole), media_files(&cut));
+    assert_eq!(a.iter().filter(|(p, _)| p.ends_with(".gif")).count(), 4);
+    assert_eq!(
+        a.iter().map(|(p, _)| p).collect::<Vec<_>>(),
+        b.iter().map(|(p, _)| p).collect::<Vec<_>>()
+    );
+    for ((p, x), (_, y)) in a.iter().zip(&b) {
+        assert!(x == y, "{p} differs in the killed and resumed run");
+    }
+    assert!(!cut.join(".partial").exists(), "scratch folder cleaned up");
+}
+
+/// Every file under `DIR/videos` and `DIR/frames`, by relative path.
+fn media_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v = Vec::new();
+    let mut stack = vec![dir.join("videos"), dir.join("frames")];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let rel = p.strip_prefix(dir).unwrap().to_string_lossy().into_owned();
+                v.push((rel, std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    v.sort();
+    v
 }
 
 /// Asserts a user error: exit 2, one paragraph naming `needles`, and no

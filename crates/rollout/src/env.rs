@@ -13,12 +13,21 @@ use crate::preprocess::Preprocessor;
 /// Sticky-action probability when [`EnvConfig::sticky_actions`] is on.
 pub const STICKY_ACTION_PROBABILITY: f32 = 0.25;
 
+/// Salt of the sticky-action draws' key, so they never share a stream with
+/// anything else derived from the episode seed.
+const STICKY_SALT: u64 = 0x5354_4943_4b59_0001;
+
 /// Environment settings; the defaults are the reference evaluation's.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EnvConfig {
     /// Emulator frames per agent step (rewards summed). Default 4.
     pub frame_skip: u32,
-    /// Sticky actions (repeat probability 0.25 per frame). Default off.
+    /// Sticky actions (Machado et al. 2018): on every emulator frame, with
+    /// probability 0.25, the previous frame's action is repeated instead of
+    /// the agent's. Default off (the reference evaluated without them). The
+    /// draws are this crate's (a splitmix64 stream keyed by the episode
+    /// seed), not ALE's, because ALE 0.6 does not save the repeated action:
+    /// this way an episode with sticky actions can be saved and continued.
     pub sticky_actions: bool,
     /// Agent steps after which an episode is cut ("capped"). Default 27,000.
     pub max_steps: u64,
@@ -118,6 +127,42 @@ pub struct EnvState {
     pub lives: i32,
     /// Lives lost so far.
     pub lives_lost: u32,
+    /// Sticky-action draws taken so far (0 without sticky actions).
+    pub sticky_draws: u64,
+    /// The action of the last emulator frame, the one a sticky frame repeats.
+    pub last_action: u8,
+}
+
+/// The sticky-action state: a counter-based stream (so saving it is two
+/// numbers) and the action of the last emulator frame.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct Sticky {
+    key: u64,
+    draws: u64,
+    last: u8,
+}
+
+impl Sticky {
+    fn new(seed: u32) -> Sticky {
+        Sticky {
+            key: splitmix64(u64::from(seed) ^ STICKY_SALT),
+            draws: 0,
+            last: 0,
+        }
+    }
+
+    /// The action this frame runs: the previous frame's with probability
+    /// [`STICKY_ACTION_PROBABILITY`], else `action`.
+    fn frame_action(&mut self, action: u8) -> u8 {
+        let h = splitmix64(self.key.wrapping_add(self.draws));
+        self.draws += 1;
+        // 24 uniform bits: exactly representable in an f32.
+        let u = (h >> 40) as f32 / (1u32 << 24) as f32;
+        if u >= STICKY_ACTION_PROBABILITY {
+            self.last = action;
+        }
+        self.last
+    }
 }
 
 /// An ALE game with dopamine's preprocessing.
@@ -131,6 +176,7 @@ pub struct AtariEnv {
     steps: u64,
     lives: i32,
     lives_lost: u32,
+    sticky: Sticky,
 }
 
 impl AtariEnv {
@@ -138,7 +184,7 @@ impl AtariEnv {
     pub fn new(game: &'static Game, cfg: &EnvConfig) -> Result<AtariEnv> {
         cfg.validate()?;
         let rom = crate::roms::find_rom(game, cfg.rom_dir.as_deref())?;
-        let ale = Ale::new(&rom, Self::ale_options(cfg, 1))?;
+        let ale = Ale::new(&rom, Self::ale_options(1))?;
         let n = ale.width() * ale.height();
         Ok(AtariEnv {
             ale,
@@ -149,17 +195,16 @@ impl AtariEnv {
             steps: 0,
             lives: 0,
             lives_lost: 0,
+            sticky: Sticky::default(),
         })
     }
 
-    fn ale_options(cfg: &EnvConfig, seed: u32) -> AleOptions {
+    /// ALE's own sticky actions stay off: this environment draws them (see
+    /// [`EnvConfig::sticky_actions`]).
+    fn ale_options(seed: u32) -> AleOptions {
         AleOptions {
             seed,
-            repeat_action_probability: if cfg.sticky_actions {
-                STICKY_ACTION_PROBABILITY
-            } else {
-                0.0
-            },
+            repeat_action_probability: 0.0,
         }
     }
 
@@ -197,7 +242,8 @@ impl AtariEnv {
     /// returns the first model frame: the reset screen pooled with a zero
     /// frame, i.e. the reset screen itself, as dopamine does.
     pub fn reset(&mut self, seed: u32) -> Result<Vec<u8>> {
-        self.ale.reload(Self::ale_options(&self.cfg, seed))?;
+        self.ale.reload(Self::ale_options(seed))?;
+        self.sticky = Sticky::new(seed);
         self.steps = 0;
         self.lives_lost = 0;
         self.lives = self.ale.lives();
@@ -229,7 +275,12 @@ impl AtariEnv {
         let mut reward = 0i64;
         let mut game_over = false;
         for t in 0..skip {
-            reward += self.ale.act(action)? as i64;
+            let a = if self.cfg.sticky_actions {
+                self.sticky.frame_action(action)
+            } else {
+                action
+            };
+            reward += self.ale.act(a)? as i64;
             let lives = self.ale.lives();
             if lives < self.lives {
                 self.lives_lost += (self.lives - lives) as u32;
@@ -260,34 +311,22 @@ impl AtariEnv {
         })
     }
 
-    /// The episode's state between two steps. Refused with sticky actions:
-    /// ALE 0.6 does not save the action it repeats, so a restored episode
-    /// would not continue exactly.
+    /// The episode's state between two steps.
     pub fn save_state(&mut self) -> Result<EnvState> {
-        if self.cfg.sticky_actions {
-            return Err(RolloutError::InvalidInput(
-                "saving an episode with sticky actions: ALE 0.6 does not save the repeated \
-                 action, so it could not continue exactly"
-                    .into(),
-            ));
-        }
         Ok(EnvState {
             ale: self.ale.save_system_state()?,
             screens: self.screens.clone(),
             steps: self.steps,
             lives: self.lives,
             lives_lost: self.lives_lost,
+            sticky_draws: self.sticky.draws,
+            last_action: self.sticky.last,
         })
     }
 
     /// Continues an episode saved by [`AtariEnv::save_state`] with emulator
     /// seed `seed` (the episode's, so the settings match its start).
     pub fn restore_state(&mut self, seed: u32, state: &EnvState) -> Result<()> {
-        if self.cfg.sticky_actions {
-            return Err(RolloutError::InvalidInput(
-                "restoring an episode with sticky actions (see AtariEnv::save_state)".into(),
-            ));
-        }
         let n = self.ale.width() * self.ale.height();
         if state.screens.iter().any(|s| s.len() != n) {
             return Err(RolloutError::InvalidInput(format!(
@@ -296,12 +335,63 @@ impl AtariEnv {
                 state.screens[1].len()
             )));
         }
-        self.ale.reload(Self::ale_options(&self.cfg, seed))?;
+        self.ale.reload(Self::ale_options(seed))?;
         self.ale.restore_system_state(&state.ale)?;
+        self.sticky = Sticky {
+            draws: state.sticky_draws,
+            last: state.last_action,
+            ..Sticky::new(seed)
+        };
         self.screens = state.screens.clone();
         self.steps = state.steps;
         self.lives = state.lives;
         self.lives_lost = state.lives_lost;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sticky_frames_repeat_the_previous_action_a_quarter_of_the_time() {
+        let mut s = Sticky::new(7);
+        assert_eq!(s.last, 0, "ALE starts from NOOP");
+        let n = 200_000u64;
+        let mut repeats = 0u64;
+        for i in 0..n {
+            // A new action every frame (repeats chain for far fewer than 200
+            // frames), so a repeat is visible as an older one.
+            let a = 1 + (i % 200) as u8;
+            let before = s.last;
+            let got = s.frame_action(a);
+            assert!(got == a || got == before);
+            if got != a {
+                repeats += 1;
+            }
+        }
+        assert_eq!(s.draws, n);
+        // Binomial(n, 0.25): standard deviation ~0.001 of n; 5 sigma.
+        let f = repeats as f64 / n as f64;
+        assert!((f - 0.25).abs() < 0.005, "repeat fraction {f}");
+        // A stream is fixed by its seed and its position, nothing else.
+        let (mut a, mut b) = (Sticky::new(7), Sticky::new(8));
+        let (xa, xb): (Vec<u8>, Vec<u8>) = (0..64)
+            .map(|i| (a.frame_action(i % 5), b.frame_action(i % 5)))
+            .unzip();
+        assert_ne!(xa, xb, "another seed, other repeats");
+        let mut c = Sticky {
+            draws: 32,
+            last: a.last,
+            ..Sticky::new(7)
+        };
+        let mut a2 = Sticky::new(7);
+        for i in 0..32 {
+            a2.frame_action(i % 5);
+        }
+        c.last = a2.last;
+        let rest: Vec<u8> = (32..64).map(|i| c.frame_action(i % 5)).collect();
+        assert_eq!(rest, xa[32..], "continued from (draws, last)");
     }
 }

@@ -162,7 +162,8 @@ pub struct RunConfig {
     pub record: RecordConfig,
     /// Save every live episode every this many batched steps, and when
     /// `stop` is raised ([`RunEvent::Snapshot`]); 0: never. Needs an agent
-    /// that saves episodes, no recordings and no sticky actions.
+    /// that saves episodes. Recordings continue too: a resumed episode's
+    /// GIF and frames are those of the uninterrupted episode.
     pub snapshot_every: u64,
     /// Saved episodes to continue, started before `jobs`.
     pub resume: Vec<EpisodeSnapshot>,
@@ -249,6 +250,7 @@ enum Reply {
     Saved {
         slot: usize,
         env: EnvState,
+        gif_bytes: Option<u64>,
         score: f64,
         elapsed: Duration,
     },
@@ -344,10 +346,15 @@ fn start(
         if cfg.record.gif_episodes.contains(&job.episode_index) {
             let (w, h) = (ws.env.ale().width(), ws.env.ale().height());
             ws.rgb = vec![0; w * h * 3];
-            let mut gif =
-                GifRecorder::create(&cfg.record.gif_path(&job), w, h, cfg.env.frame_skip)?;
+            let mut gif = GifRecorder::create(
+                &cfg.record.gif_path(&job),
+                w,
+                h,
+                cfg.env.frame_skip,
+                cfg.record.score_band,
+            )?;
             ws.env.ale().screen_rgb(&mut ws.rgb)?;
-            gif.push_rgb(&ws.rgb)?;
+            gif.push_rgb(&ws.rgb, 0.0, 0)?;
             ws.gif = Some(gif);
         }
         if cfg.record.png_episodes.contains(&job.episode_index) {
@@ -378,6 +385,31 @@ fn restore(
         };
         let mut env = slot_env(cfg, slots, slot, &job)?;
         env.restore_state(snap.seed, &snap.env)?;
+        let (w, h) = (env.ale().width(), env.ale().height());
+        let (gif, rgb) = if cfg.record.gif_episodes.contains(&job.episode_index) {
+            let path = cfg.record.gif_path(&job);
+            let bytes = snap.gif_bytes.ok_or_else(|| RolloutError::Record {
+                path: path.clone(),
+                reason: "cannot continue the recording: the episode was saved without one".into(),
+            })?;
+            let gif = GifRecorder::resume(
+                &path,
+                bytes,
+                w,
+                h,
+                cfg.env.frame_skip,
+                cfg.record.score_band,
+            )?;
+            (Some(gif), vec![0; w * h * 3])
+        } else {
+            (None, Vec::new())
+        };
+        let png = if cfg.record.png_episodes.contains(&job.episode_index) {
+            // Frames 0..step-1 were written before the snapshot.
+            Some(PngDumper::resume(&cfg.record.png_dir(&job), snap.step)?)
+        } else {
+            None
+        };
         slots[slot] = Some(WorkerSlot {
             env,
             job,
@@ -386,9 +418,9 @@ fn restore(
             score: snap.score,
             before: snap.elapsed,
             started: Instant::now(),
-            gif: None,
-            png: None,
-            rgb: Vec::new(),
+            gif,
+            png,
+            rgb,
         });
         Ok(())
     })();
@@ -405,15 +437,16 @@ fn save(slots: &mut [Option<WorkerSlot>], slot: usize) -> Reply {
     let Some(Some(ws)) = slots.get_mut(slot) else {
         return Reply::Failed(RolloutError::Worker(format!("slot {slot} has no episode")));
     };
-    match ws.env.save_state() {
-        Ok(env) => Reply::Saved {
+    let res = (|| -> Result<Reply, RolloutError> {
+        Ok(Reply::Saved {
             slot,
-            env,
+            env: ws.env.save_state()?,
+            gif_bytes: ws.gif.as_mut().map(GifRecorder::save).transpose()?,
             score: ws.score,
             elapsed: ws.before + ws.started.elapsed(),
-        },
-        Err(e) => Reply::Failed(e),
-    }
+        })
+    })();
+    res.unwrap_or_else(Reply::Failed)
 }
 
 fn step(slots: &mut [Option<WorkerSlot>], slot: usize, action: u8) -> Reply {
@@ -425,7 +458,7 @@ fn step(slots: &mut [Option<WorkerSlot>], slot: usize, action: u8) -> Reply {
         ws.score += out.reward as f64;
         if let Some(gif) = ws.gif.as_mut() {
             ws.env.ale().screen_rgb(&mut ws.rgb)?;
-            gif.push_rgb(&ws.rgb)?;
+            gif.push_rgb(&ws.rgb, ws.score, ws.env.steps())?;
         }
         if let Some(png) = ws.png.as_mut() {
             png.push(&out.frame)?;
@@ -501,15 +534,6 @@ where
             "run: expected batch >= 1 and threads >= 1, found batch {} and threads {}",
             cfg.batch, cfg.threads
         ))
-        .into());
-    }
-    let saving = cfg.snapshot_every > 0 || !cfg.resume.is_empty();
-    if saving && (!cfg.record.is_empty() || cfg.env.sticky_actions) {
-        return Err(RolloutError::InvalidInput(
-            "run: snapshots and resumed episodes need no recordings and no sticky actions \
-             (recorders stream to files, and ALE 0.6 does not save the repeated action)"
-                .into(),
-        )
         .into());
     }
     Window::new(cfg.window)?;
@@ -665,6 +689,7 @@ where
                 let Reply::Saved {
                     slot,
                     env,
+                    gif_bytes,
                     score,
                     elapsed,
                 } = r
@@ -688,6 +713,7 @@ where
                     elapsed,
                     window: l.window.clone(),
                     env,
+                    gif_bytes,
                     agent: bytes,
                 });
             }

@@ -3,11 +3,13 @@
 //! exactly (the emulator, the window, the step, the score) plus the agent's
 //! own bytes ([`crate::Agent::save_episode`]).
 //!
-//! Layout (little-endian): the magic `MTROEP01`, the fields in declaration
-//! order (byte strings and the game name as a `u32` length and the bytes),
-//! then an FNV-1a 64 checksum of everything before it, so a damaged file is
-//! refused before its emulator bytes reach ALE (which aborts on a malformed
-//! state).
+//! Layout (little-endian): the magic `MTROEP02`, the fields in declaration
+//! order (byte strings and the game name as a `u32` length and the bytes;
+//! `gif_bytes` as `u64::MAX` when absent), then an FNV-1a 64 checksum of
+//! everything before it, so a damaged file is refused before its emulator
+//! bytes reach ALE (which aborts on a malformed state). Files of the first
+//! layout, `MTROEP01` (no sticky-action state, no recording: neither could
+//! be saved then), are read too.
 
 use std::time::Duration;
 
@@ -16,7 +18,8 @@ use crate::error::{Result, RolloutError};
 use crate::games::{self, Game};
 use crate::window::Window;
 
-const MAGIC: &[u8; 8] = b"MTROEP01";
+const MAGIC: &[u8; 8] = b"MTROEP02";
+const MAGIC_V1: &[u8; 8] = b"MTROEP01";
 
 /// One in-flight episode, saved between two agent steps.
 #[derive(Clone, Debug, PartialEq)]
@@ -39,6 +42,9 @@ pub struct EpisodeSnapshot {
     pub window: Window,
     /// The emulator and the preprocessing buffers.
     pub env: EnvState,
+    /// Length of the episode's GIF recording at the snapshot, if it is
+    /// recorded ([`crate::record::GifRecorder::save`]).
+    pub gif_bytes: Option<u64>,
     /// The agent's state of the episode ([`crate::Agent::save_episode`]).
     pub agent: Vec<u8>,
 }
@@ -115,6 +121,9 @@ impl EpisodeSnapshot {
         o.extend_from_slice(&self.env.steps.to_le_bytes());
         o.extend_from_slice(&self.env.lives.to_le_bytes());
         o.extend_from_slice(&self.env.lives_lost.to_le_bytes());
+        o.extend_from_slice(&self.env.sticky_draws.to_le_bytes());
+        o.push(self.env.last_action);
+        o.extend_from_slice(&self.gif_bytes.unwrap_or(u64::MAX).to_le_bytes());
         put_bytes(&mut o, &self.agent);
         let sum = fnv1a(&o);
         o.extend_from_slice(&sum.to_le_bytes());
@@ -124,8 +133,9 @@ impl EpisodeSnapshot {
     /// Reads bytes written by [`EpisodeSnapshot::to_bytes`]; damaged or
     /// foreign bytes are an error, never a guess.
     pub fn from_bytes(bytes: &[u8]) -> Result<EpisodeSnapshot> {
-        if bytes.len() < MAGIC.len() + 8 || &bytes[..MAGIC.len()] != MAGIC {
-            return Err(bad("expected the magic MTROEP01 (not an episode snapshot)"));
+        let v1 = bytes.len() >= MAGIC.len() && &bytes[..MAGIC.len()] == MAGIC_V1;
+        if bytes.len() < MAGIC.len() + 8 || (&bytes[..MAGIC.len()] != MAGIC && !v1) {
+            return Err(bad("expected the magic MTROEP02 (not an episode snapshot)"));
         }
         let (body, sum) = bytes.split_at(bytes.len() - 8);
         if fnv1a(body) != u64::from_le_bytes(sum.try_into().expect("8 bytes")) {
@@ -159,6 +169,14 @@ impl EpisodeSnapshot {
         let steps = r.u64()?;
         let lives = r.u32()? as i32;
         let lives_lost = r.u32()?;
+        let (sticky_draws, last_action, gif_bytes) = if v1 {
+            (0, 0, None)
+        } else {
+            let draws = r.u64()?;
+            let last = r.take(1)?[0];
+            let gif = Some(r.u64()?).filter(|&n| n != u64::MAX);
+            (draws, last, gif)
+        };
         let agent = r.bytes()?;
         if !r.b.is_empty() {
             return Err(bad("trailing bytes"));
@@ -178,7 +196,10 @@ impl EpisodeSnapshot {
                 steps,
                 lives,
                 lives_lost,
+                sticky_draws,
+                last_action,
             },
+            gif_bytes,
             agent,
         })
     }
@@ -209,7 +230,10 @@ mod tests {
                 steps: 41,
                 lives: -1,
                 lives_lost: 2,
+                sticky_draws: 123,
+                last_action: 4,
             },
+            gif_bytes: Some(4567),
             agent: vec![9; 17],
         };
         let b = s.to_bytes();
@@ -222,5 +246,24 @@ mod tests {
             .contains("checksum"));
         assert!(EpisodeSnapshot::from_bytes(&b[..b.len() - 1]).is_err());
         assert!(EpisodeSnapshot::from_bytes(b"nonsense").is_err());
+        let none = EpisodeSnapshot {
+            gif_bytes: None,
+            ..s.clone()
+        };
+        assert_eq!(EpisodeSnapshot::from_bytes(&none.to_bytes()).unwrap(), none);
+        // The first layout: no sticky state, no recording.
+        let mut v1 = b"MTROEP01".to_vec();
+        let body = &b[8..b.len() - 8];
+        let agent_at = body.len() - (4 + 17);
+        v1.extend_from_slice(&body[..agent_at - (8 + 1 + 8)]);
+        v1.extend_from_slice(&body[agent_at..]);
+        let sum = fnv1a(&v1);
+        v1.extend_from_slice(&sum.to_le_bytes());
+        let old = EpisodeSnapshot::from_bytes(&v1).unwrap();
+        assert_eq!(
+            (old.env.sticky_draws, old.env.last_action, old.gif_bytes),
+            (0, 0, None)
+        );
+        assert_eq!(old.agent, s.agent);
     }
 }

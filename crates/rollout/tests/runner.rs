@@ -97,6 +97,7 @@ fn recording_writes_gif_and_numbered_pngs() {
         dir: dir.clone(),
         gif_episodes: [1].into(),
         png_episodes: [0].into(),
+        score_band: false,
     };
     struct Keep(Vec<Vec<u8>>);
     impl Agent for Keep {
@@ -198,8 +199,12 @@ fn agent_errors_and_bad_actions_propagate() {
     );
 }
 
+/// An episode's game, tag, index, seed, score, steps, frames, lives lost
+/// and cap.
+type Outcome = (String, u32, u64, u32, f64, u64, u64, u32, bool);
+
 /// The outcome of a result, without its wall time and slot.
-fn outcome(r: &rollout::EpisodeResult) -> (String, u32, u64, u32, f64, u64, u64, u32, bool) {
+fn outcome(r: &rollout::EpisodeResult) -> Outcome {
     (
         r.game.to_string(),
         r.tag,
@@ -213,42 +218,11 @@ fn outcome(r: &rollout::EpisodeResult) -> (String, u32, u64, u32, f64, u64, u64,
     )
 }
 
-/// Mixed games and tags in one batch play exactly as one episode at a time;
-/// and a run stopped at any snapshot and continued from it (in a fresh
-/// emulator, with another batch size) ends every episode exactly as the
-/// uninterrupted run: the emulator state (RAM, CPU, RNG), the pooling
-/// buffers, the window and the agent's draws all survive the round trip
-/// through bytes.
-#[test]
-fn snapshots_continue_episodes_exactly() {
-    let (pong, breakout) = (
-        games::lookup("Pong").unwrap(),
-        games::lookup("Breakout").unwrap(),
-    );
-    let mut cfg = RunConfig::new(pong, 0, common::short(90));
-    cfg.run_seed = 5;
-    cfg.jobs = (0..3)
-        .flat_map(|i| {
-            [
-                EpisodeJob::new(pong, i),
-                EpisodeJob {
-                    tag: 1,
-                    ..EpisodeJob::new(breakout, i)
-                },
-            ]
-        })
-        .collect();
-    let sorted = |mut v: Vec<rollout::EpisodeResult>| {
-        let mut o: Vec<_> = v.drain(..).map(|r| outcome(&r)).collect();
-        o.sort_by(|a, b| a.partial_cmp(b).unwrap());
-        o
-    };
-    let one_at_a_time = sorted(results_of(&cfg));
-    cfg.batch = 4;
-    cfg.threads = 2;
-    assert_eq!(sorted(results_of(&cfg)), one_at_a_time, "batch composition");
-
-    // Stop after the first snapshot (taken after 25 batched steps), then resume.
+/// Stops `cfg`'s run at its first snapshot (after 25 batched steps) and
+/// continues it from the snapshot's bytes with another batch size: every
+/// episode must end as in the uninterrupted run (returned, sorted).
+fn stop_and_resume(cfg: &RunConfig) -> Vec<Outcome> {
+    let mut cfg = cfg.clone();
     cfg.snapshot_every = 25;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     cfg.stop = Some(stop.clone());
@@ -269,7 +243,7 @@ fn snapshots_continue_episodes_exactly() {
     })
     .unwrap_err();
     assert!(matches!(e, RunError::Interrupted), "{e}");
-    assert_eq!(snaps.len(), 4, "every slot was live");
+    assert_eq!(snaps.len(), cfg.batch, "every slot was live");
     assert!(snaps.iter().all(|s| s.step > 1));
     let in_flight: Vec<(u32, u64)> = snaps.iter().map(|s| (s.tag, s.episode_index)).collect();
     let done: Vec<(u32, u64)> = first.iter().map(|o| (o.1, o.2)).collect();
@@ -281,7 +255,110 @@ fn snapshots_continue_episodes_exactly() {
         !in_flight.contains(&(j.tag, j.episode_index)) && !done.contains(&(j.tag, j.episode_index))
     });
     let mut all = first;
-    all.extend(sorted(results_of(&resume)));
+    all.extend(results_of(&resume).iter().map(outcome));
     all.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    assert_eq!(all, one_at_a_time, "resumed from the snapshot");
+    all
+}
+
+/// Pong and Breakout episodes 0..3 (tags 0 and 1), run seed 5.
+fn mixed_jobs(max_steps: u64) -> RunConfig {
+    let (pong, breakout) = (
+        games::lookup("Pong").unwrap(),
+        games::lookup("Breakout").unwrap(),
+    );
+    let mut cfg = RunConfig::new(pong, 0, common::short(max_steps));
+    cfg.run_seed = 5;
+    cfg.jobs = (0..3)
+        .flat_map(|i| {
+            [
+                EpisodeJob::new(pong, i),
+                EpisodeJob {
+                    tag: 1,
+                    ..EpisodeJob::new(breakout, i)
+                },
+            ]
+        })
+        .collect();
+    cfg
+}
+
+fn sorted(v: Vec<rollout::EpisodeResult>) -> Vec<Outcome> {
+    let mut o: Vec<_> = v.iter().map(outcome).collect();
+    o.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    o
+}
+
+/// Mixed games and tags in one batch play exactly as one episode at a time;
+/// and a run stopped at any snapshot and continued from it (in a fresh
+/// emulator, with another batch size) ends every episode exactly as the
+/// uninterrupted run: the emulator state (RAM, CPU, RNG), the pooling
+/// buffers, the window and the agent's draws all survive the round trip
+/// through bytes.
+#[test]
+fn snapshots_continue_episodes_exactly() {
+    let mut cfg = mixed_jobs(90);
+    let one_at_a_time = sorted(results_of(&cfg));
+    cfg.batch = 4;
+    cfg.threads = 2;
+    assert_eq!(sorted(results_of(&cfg)), one_at_a_time, "batch composition");
+    assert_eq!(
+        stop_and_resume(&cfg),
+        one_at_a_time,
+        "resumed from the snapshot"
+    );
+}
+
+/// The same with sticky actions and recordings (GIF with the score band,
+/// model-frame PNGs): the sticky draws continue, and every recorded file of
+/// the resumed run is byte for byte the uninterrupted run's.
+#[test]
+fn snapshots_continue_sticky_and_recorded_episodes_exactly() {
+    let mut cfg = mixed_jobs(60);
+    cfg.env.sticky_actions = true;
+    cfg.batch = 4;
+    cfg.threads = 2;
+    let record = |dir: &std::path::Path| RecordConfig {
+        dir: dir.to_path_buf(),
+        gif_episodes: [0, 1].into(),
+        png_episodes: [0].into(),
+        score_band: true,
+    };
+    let (a, b) = (common::scratch("whole"), common::scratch("resumed"));
+    cfg.record = record(&a);
+    let whole = sorted(results_of(&cfg));
+    cfg.record = record(&b);
+    assert_eq!(stop_and_resume(&cfg), whole, "resumed from the snapshot");
+    // Every file of the uninterrupted recording, and no other.
+    fn files(root: &std::path::Path) -> Vec<(std::path::PathBuf, Vec<u8>)> {
+        let mut v = Vec::new();
+        let mut stack = vec![root.to_path_buf()];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(&d).unwrap() {
+                let p = e.unwrap().path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else {
+                    v.push((
+                        p.strip_prefix(root).unwrap().to_path_buf(),
+                        std::fs::read(&p).unwrap(),
+                    ));
+                }
+            }
+        }
+        v.sort();
+        v
+    }
+    let (fa, fb) = (files(&a), files(&b));
+    assert_eq!(
+        fa.iter()
+            .filter(|(p, _)| p.extension().unwrap() == "gif")
+            .count(),
+        4
+    );
+    assert!(fa.len() > 50, "{} files", fa.len());
+    assert_eq!(fa.len(), fb.len());
+    for ((pa, da), (pb, db)) in fa.iter().zip(&fb) {
+        assert_eq!(pa, pb);
+        assert!(da == db, "{} differs after the resume", pa.display());
+    }
 }

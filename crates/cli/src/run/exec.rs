@@ -358,18 +358,7 @@ pub fn plan(args: &RunArgs) -> Result<Plan> {
         .filter(|w| !done.contains(&key(w)))
         .copied()
         .collect();
-    let snapshot_every = if args.snapshot_every > 0
-        && (args.record > 0 || args.dump_frames > 0 || args.sticky_actions)
-    {
-        eprintln!(
-            "mtro-run: no in-flight snapshots with --record, --dump-frames or --sticky-actions \
-             (recordings stream to files; ALE 0.6 does not save the repeated action): \
-             interrupted episodes will be played again from their start"
-        );
-        0
-    } else {
-        args.snapshot_every
-    };
+    let snapshot_every = args.snapshot_every;
     let mut resumed = Vec::new();
     let mut resumed_keys = HashSet::new();
     if let Some(cp) = checkpoint {
@@ -450,8 +439,6 @@ pub fn plan(args: &RunArgs) -> Result<Plan> {
 struct RunHook {
     strategies: Vec<StrategyKind>,
     progress: Progress,
-    gif_episodes: BTreeSet<u64>,
-    rewards: HashMap<(&'static str, u32, u64), Vec<f32>>,
     target_episode: HashMap<(&'static str, u32), u64>,
     targets: BTreeMap<(&'static str, u32), TargetTrace>,
     fallback_logged: HashSet<(&'static str, u32)>,
@@ -483,15 +470,6 @@ impl StepHook for RunHook {
             t.push(v.episode_index, v.step, &d.target, d.target_return);
         }
     }
-
-    fn stepped(&mut self, ep: &EpisodeStart, reward: f32, _done: bool) {
-        if self.gif_episodes.contains(&ep.episode_index) {
-            self.rewards
-                .entry((ep.game.name, ep.tag, ep.episode_index))
-                .or_default()
-                .push(reward);
-        }
-    }
 }
 
 /// Plays the plan's work: one [`rollout::run_episodes`] call over every
@@ -505,8 +483,9 @@ pub fn play(args: &RunArgs, plan: &Plan, stop: Arc<AtomicBool>) -> Result<Played
         None => None,
     };
     let mut log_file = EpisodeLog::open_append(&plan.log_path())?;
+    // Recordings in the making; a resumed episode continues its own there.
     let scratch = out.join(".partial");
-    if scratch.exists() {
+    if scratch.exists() && plan.resumed.is_empty() {
         std::fs::remove_dir_all(&scratch)
             .with_context(|| format!("cannot clear {}", scratch.display()))?;
     }
@@ -529,7 +508,30 @@ pub fn play(args: &RunArgs, plan: &Plan, stop: Arc<AtomicBool>) -> Result<Played
         dir: scratch.clone(),
         gif_episodes: (0..args.record.min(args.episodes)).collect(),
         png_episodes: (0..args.dump_frames.min(args.episodes)).collect(),
+        score_band: true,
     };
+    // A run killed between moving a finished episode's recording into place
+    // and logging the episode replays it from its snapshot: move it back.
+    for snap in &plan.resumed {
+        let job = EpisodeJob {
+            game: snap.game,
+            episode_index: snap.episode_index,
+            tag: snap.tag,
+        };
+        let name = strategies[snap.tag as usize].name();
+        let idx = snap.episode_index;
+        let (gif, png) = (record.gif_path(&job), record.png_dir(&job));
+        let (gif_out, png_out) = (
+            media::gif_path(out, snap.game.name, name, idx),
+            media::frames_dir(out, snap.game.name, name, idx),
+        );
+        if record.gif_episodes.contains(&idx) && !gif.exists() && gif_out.exists() {
+            media::move_gif(&gif_out, &gif)?;
+        }
+        if record.png_episodes.contains(&idx) && !png.exists() && png_out.exists() {
+            media::move_frames(&png_out, &png)?;
+        }
+    }
 
     let specs = Arc::new(plan.specs.clone());
     let choice_strategies = strategies.clone();
@@ -566,8 +568,6 @@ pub fn play(args: &RunArgs, plan: &Plan, stop: Arc<AtomicBool>) -> Result<Played
     let mut hook = RunHook {
         strategies: strategies.clone(),
         progress: Progress::new(label, total, std::io::stderr().is_terminal()),
-        gif_episodes: record.gif_episodes.clone(),
-        rewards: HashMap::new(),
         target_episode: HashMap::new(),
         targets: BTreeMap::new(),
         fallback_logged: HashSet::new(),
@@ -618,11 +618,6 @@ pub fn play(args: &RunArgs, plan: &Plan, stop: Arc<AtomicBool>) -> Result<Played
         match event {
             RunEvent::Finished(res) => {
                 let kind = strategies[res.tag as usize];
-                let rewards = agent
-                    .hook_mut()
-                    .rewards
-                    .remove(&(res.game, res.tag, res.episode_index))
-                    .unwrap_or_default();
                 let job = EpisodeJob {
                     game: rollout::games::lookup(res.game)?,
                     episode_index: res.episode_index,
@@ -636,10 +631,9 @@ pub fn play(args: &RunArgs, plan: &Plan, stop: Arc<AtomicBool>) -> Result<Played
                     )?;
                 }
                 if record.gif_episodes.contains(&res.episode_index) {
-                    media::gif_with_score(
+                    media::move_gif(
                         &record.gif_path(&job),
                         &media::gif_path(out, res.game, kind.name(), res.episode_index),
-                        &rewards,
                     )?;
                 }
                 let barp = agent
@@ -694,12 +688,13 @@ pub fn play(args: &RunArgs, plan: &Plan, stop: Arc<AtomicBool>) -> Result<Played
         w.flush()
             .with_context(|| format!("--trace {}: cannot write", p.display()))?;
     }
-    if scratch.exists() {
-        let _ = std::fs::remove_dir_all(&scratch);
-    }
     let outcome = match result {
         Ok(_) => {
             Checkpoint::remove(out)?;
+            // Kept otherwise: the saved episodes' recordings continue from it.
+            if scratch.exists() {
+                let _ = std::fs::remove_dir_all(&scratch);
+            }
             Outcome::Completed
         }
         Err(RunError::Interrupted) => Outcome::Interrupted,

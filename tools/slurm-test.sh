@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # tools/slurm-test.sh: the Slurm scripts of deploy/slurm on a real Slurm.
 #
-# Opt-in (it installs packages and starts daemons; run as root on Debian):
+# Run by CI after the test command (it installs packages and starts daemons;
+# run as root on Debian):
 #   tools/slurm-test.sh
 #   MTRO_RUN=target/debug/mtro-run MTRO_STATS=target/debug/mtro-stats tools/slurm-test.sh
 #

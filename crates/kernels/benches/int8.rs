@@ -1,5 +1,5 @@
 //! The 40 weight matmuls of one 200M MGDT step in int8 (W8A8,
-//! `mgdt_kernels::int8`) and in f32 (`PackedLinear`, exact mode's kernel),
+//! `Precision::Int8`) and in f32 (exact mode's kernel), both `PackedLinear`,
 //! interleaved in the same run: each repetition times one f32 step, then
 //! one int8 step, so both see the same machine load; medians are reported.
 //!
@@ -17,10 +17,16 @@
 
 use std::time::Instant;
 
-use mgdt_kernels::int8::{Int8Kernel, QuantLinear};
 use mgdt_kernels::{
-    cpu_features, gelu_tanh, Epilogue, Input, Output, PackedLinear, Pool, Precision,
+    cpu_features, gelu_tanh, Epilogue, Input, Kernel, Output, PackedLinear, Pool, Precision,
 };
+
+/// The int8 kernels, in order of preference.
+fn int8_kernels() -> impl Iterator<Item = Kernel> {
+    Kernel::ALL
+        .into_iter()
+        .filter(|k| k.precision() == Precision::Int8)
+}
 
 const LAYERS: usize = 10;
 const SHAPES: [(usize, usize); 4] = [(1280, 3840), (1280, 1280), (1280, 5120), (5120, 1280)];
@@ -63,7 +69,7 @@ fn median(v: &mut [f64]) -> f64 {
     v[v.len() / 2]
 }
 
-fn bench(kernel: Int8Kernel, ms: &[usize], reps: &dyn Fn(usize) -> usize, pool: &Pool) {
+fn bench(kernel: Kernel, ms: &[usize], reps: &dyn Fn(usize) -> usize, pool: &Pool) {
     let f32_kernel = cpu_features().kernel_for(Precision::F32);
     let mut f32_layers = Vec::with_capacity(LAYERS * 4);
     let mut int8_layers = Vec::with_capacity(LAYERS * 4);
@@ -72,7 +78,7 @@ fn bench(kernel: Int8Kernel, ms: &[usize], reps: &dyn Fn(usize) -> usize, pool: 
         for &(k, n) in &SHAPES {
             let (w, b) = (rng.vec(k * n), rng.vec(n));
             f32_layers.push(PackedLinear::new(&w, Some(&b), k, n, Precision::F32));
-            match QuantLinear::with_kernel(&w, Some(&b), k, n, kernel) {
+            match PackedLinear::with_kernel(&w, Some(&b), k, n, kernel) {
                 Ok(l) => int8_layers.push(l),
                 Err(e) => {
                     println!("{kernel}: skipped: {e}");
@@ -109,7 +115,12 @@ fn bench(kernel: Int8Kernel, ms: &[usize], reps: &dyn Fn(usize) -> usize, pool: 
             for l in &int8_layers {
                 let x = if l.k() == 1280 { &xs[0] } else { &xs[1] };
                 let o = &mut out8[..m * l.n()];
-                l.forward(x, m, o, pool, Epilogue::Store);
+                l.run(
+                    Input::Rows(&x[..m * l.k()]),
+                    Output::Rows(o),
+                    Epilogue::Store,
+                    pool,
+                );
                 std::hint::black_box(&o);
             }
         };
@@ -147,7 +158,7 @@ fn bench(kernel: Int8Kernel, ms: &[usize], reps: &dyn Fn(usize) -> usize, pool: 
 /// the int8 layer against the f32 layer on the same inputs.
 fn errors(w: &[f32], k: usize, n: usize, x: &[f32], m: usize, pool: &Pool) -> (f64, f64) {
     let exact = PackedLinear::new(w, None, k, n, Precision::F32);
-    let int8 = QuantLinear::new(w, None, k, n);
+    let int8 = PackedLinear::new(w, None, k, n, Precision::Int8);
     let (mut y, mut y8) = (vec![0.0f32; m * n], vec![0.0f32; m * n]);
     exact.run(
         Input::Rows(&x[..m * k]),
@@ -155,7 +166,12 @@ fn errors(w: &[f32], k: usize, n: usize, x: &[f32], m: usize, pool: &Pool) -> (f
         Epilogue::Store,
         pool,
     );
-    int8.forward(x, m, &mut y8, pool, Epilogue::Store);
+    int8.run(
+        Input::Rows(&x[..m * k]),
+        Output::Rows(&mut y8),
+        Epilogue::Store,
+        pool,
+    );
     let (mut num, mut den, mut worst) = (0f64, 0f64, 0f64);
     for (&a, &b) in y.iter().zip(&y8) {
         let d = f64::from(b) - f64::from(a);
@@ -191,7 +207,7 @@ fn accuracy(pool: &Pool) {
     let mut rng = XorShift(0x5eed);
     println!(
         "int8 ({}) vs f32, M = {m}, Gaussian weights (sd 0.02): relative rms error, max abs error / rms(y)",
-        Int8Kernel::best()
+        cpu_features().kernel_for(Precision::Int8)
     );
     for &(k, n) in &SHAPES {
         let w = rng.gaussian(k * n, 0.02);
@@ -236,9 +252,8 @@ fn main() {
         "threads {}; {}; int8 kernels here: {:?}",
         pool.threads(),
         cpu_features(),
-        Int8Kernel::ALL
-            .iter()
-            .filter(|k| k.supported().is_ok())
+        int8_kernels()
+            .filter(|&k| cpu_features().supports(k).is_ok())
             .map(|k| k.name())
             .collect::<Vec<_>>()
     );
@@ -257,13 +272,12 @@ fn main() {
         .collect();
     let fixed: Option<usize> = arg("--reps").map(|s| s.parse().expect("--reps takes a number"));
     let reps = move |m: usize| fixed.unwrap_or(if m > 1000 { 3 } else { 7 });
-    let kernels: Vec<Int8Kernel> = match arg("--kernel") {
-        None => vec![Int8Kernel::best()],
+    let kernels: Vec<Kernel> = match arg("--kernel") {
+        None => vec![cpu_features().kernel_for(Precision::Int8)],
         Some(list) => list
             .split(',')
             .map(|s| {
-                Int8Kernel::ALL
-                    .into_iter()
+                int8_kernels()
                     .find(|k| k.name() == s.trim())
                     .unwrap_or_else(|| {
                         eprintln!("--kernel: unknown int8 kernel {s:?}");

@@ -22,6 +22,14 @@ pub struct CpuFeatures {
     pub avx512_bf16: bool,
     /// CPUID reports AMX-TILE and AMX-BF16.
     pub amx_bf16: bool,
+    /// CPUID reports AMX-TILE and AMX-INT8.
+    pub amx_int8: bool,
+    /// AVX-512 VNNI (`vpdpbusd` zmm), usable (with AVX-512F).
+    pub avx512_vnni: bool,
+    /// AVX-VNNI (`vpdpbusd` ymm, VEX encoded), usable (with AVX2).
+    pub avx_vnni: bool,
+    /// The aarch64 dotprod extension (`sdot`).
+    pub dotprod: bool,
     /// Linux granted this process the AMX tile data state
     /// (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)` succeeded).
     pub amx_permitted: bool,
@@ -29,6 +37,8 @@ pub struct CpuFeatures {
     pub f32_kernel: Kernel,
     /// Default kernel for [`Precision::Bf16`].
     pub bf16_kernel: Kernel,
+    /// Default kernel for [`Precision::Int8`].
+    pub int8_kernel: Kernel,
 }
 
 impl CpuFeatures {
@@ -37,6 +47,7 @@ impl CpuFeatures {
         match precision {
             Precision::F32 => self.f32_kernel,
             Precision::Bf16 => self.bf16_kernel,
+            Precision::Int8 => self.int8_kernel,
         }
     }
 
@@ -71,6 +82,37 @@ impl CpuFeatures {
                     Ok(())
                 }
             }
+            Kernel::Int8Portable => Ok(()),
+            Kernel::Int8Avx2 => self
+                .avx2_fma
+                .then_some(())
+                .ok_or("the CPU (or the OS) does not provide AVX2"),
+            Kernel::Int8AvxVnni => (self.avx2_fma && self.avx_vnni)
+                .then_some(())
+                .ok_or("the CPU does not report AVX-VNNI"),
+            Kernel::Int8Avx512Vnni => (self.avx512f && self.avx512_vnni)
+                .then_some(())
+                .ok_or("the CPU (or the OS) does not provide AVX-512F with AVX512-VNNI"),
+            Kernel::Int8Amx => {
+                if !self.amx_int8 {
+                    Err("the CPU does not report AMX-TILE and AMX-INT8")
+                } else if !self.amx_permitted {
+                    Err("the OS refused AMX tile permission (arch_prctl ARCH_REQ_XCOMP_PERM)")
+                } else if !self.avx2_fma {
+                    Err("the int8 AMX kernel's packing needs AVX2")
+                } else {
+                    Ok(())
+                }
+            }
+            Kernel::Int8Neon => {
+                if cfg!(target_arch = "aarch64") {
+                    self.dotprod
+                        .then_some(())
+                        .ok_or("the CPU does not report the dotprod extension (sdot)")
+                } else {
+                    Err("NEON sdot is an aarch64 kernel")
+                }
+            }
         }
     }
 }
@@ -79,14 +121,20 @@ impl fmt::Display for CpuFeatures {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "avx2_fma={} avx512f={} avx512_bf16={} amx_bf16={} amx_permitted={}; f32 -> {}, bf16 -> {}",
+            "avx2_fma={} avx512f={} avx512_bf16={} amx_bf16={} amx_int8={} avx512_vnni={} \
+             avx_vnni={} dotprod={} amx_permitted={}; f32 -> {}, bf16 -> {}, int8 -> {}",
             self.avx2_fma,
             self.avx512f,
             self.avx512_bf16,
             self.amx_bf16,
+            self.amx_int8,
+            self.avx512_vnni,
+            self.avx_vnni,
+            self.dotprod,
             self.amx_permitted,
             self.f32_kernel,
-            self.bf16_kernel
+            self.bf16_kernel,
+            self.int8_kernel
         )
     }
 }
@@ -105,8 +153,17 @@ pub fn cpu_features() -> CpuFeatures {
 }
 
 fn detect() -> CpuFeatures {
-    let (avx2_fma, avx512f, avx512_bf16, amx_bf16) = detect_isa();
-    let amx_permitted = amx_bf16 && request_amx_permission();
+    let Isa {
+        avx2_fma,
+        avx512f,
+        avx512_bf16,
+        amx_bf16,
+        amx_int8,
+        avx512_vnni,
+        avx_vnni,
+        dotprod,
+    } = detect_isa();
+    let amx_permitted = (amx_bf16 || amx_int8) && request_amx_permission();
     // Splitting f32 into bf16 parts makes AMX beat the FMA units even at
     // six tile products per k (`cargo bench -p mgdt-kernels`: 1.66x at
     // M = 4864, 1.14x at M = 152).
@@ -128,38 +185,87 @@ fn detect() -> CpuFeatures {
     } else {
         Kernel::Bf16Portable
     };
-    CpuFeatures {
+    let mut f = CpuFeatures {
         avx2_fma,
         avx512f,
         avx512_bf16,
         amx_bf16,
+        amx_int8,
+        avx512_vnni,
+        avx_vnni,
+        dotprod,
         amx_permitted,
         f32_kernel,
         bf16_kernel,
-    }
+        int8_kernel: Kernel::Int8Portable,
+    };
+    // The int8 kernels in order of preference: the widest integer dot
+    // product first.
+    f.int8_kernel = [
+        Kernel::Int8Amx,
+        Kernel::Int8Avx512Vnni,
+        Kernel::Int8AvxVnni,
+        Kernel::Int8Avx2,
+        Kernel::Int8Neon,
+    ]
+    .into_iter()
+    .find(|&k| f.supports(k).is_ok())
+    .unwrap_or(Kernel::Int8Portable);
+    f
+}
+
+/// The instruction sets [`detect_isa`] found.
+#[derive(Default)]
+struct Isa {
+    avx2_fma: bool,
+    avx512f: bool,
+    avx512_bf16: bool,
+    amx_bf16: bool,
+    amx_int8: bool,
+    avx512_vnni: bool,
+    avx_vnni: bool,
+    dotprod: bool,
 }
 
 #[cfg(target_arch = "x86_64")]
-fn detect_isa() -> (bool, bool, bool, bool) {
+fn detect_isa() -> Isa {
     use std::arch::x86_64::__cpuid_count;
     let avx2_fma = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
     let avx512f = std::is_x86_feature_detected!("avx512f");
     let avx512_bf16 = avx512f && std::is_x86_feature_detected!("avx512bf16");
-    // CPUID leaf 7 subleaf 0, EDX: bit 22 AMX-BF16, bit 24 AMX-TILE. Read
-    // directly so detection does not depend on which AMX names std knows.
+    // CPUID leaf 7 subleaf 0, EDX: bit 22 AMX-BF16, bit 24 AMX-TILE, bit 25
+    // AMX-INT8. Read directly so detection does not depend on which AMX
+    // names std knows.
     let max_leaf = __cpuid_count(0, 0).eax;
-    let amx = if max_leaf >= 7 {
-        let edx = __cpuid_count(7, 0).edx;
-        (edx >> 22) & 1 == 1 && (edx >> 24) & 1 == 1
+    let edx = if max_leaf >= 7 {
+        __cpuid_count(7, 0).edx
     } else {
-        false
+        0
     };
-    (avx2_fma, avx512f, avx512_bf16, amx)
+    let tile = (edx >> 24) & 1 == 1;
+    Isa {
+        avx2_fma,
+        avx512f,
+        avx512_bf16,
+        amx_bf16: tile && (edx >> 22) & 1 == 1,
+        amx_int8: tile && (edx >> 25) & 1 == 1,
+        avx512_vnni: avx512f && std::is_x86_feature_detected!("avx512vnni"),
+        avx_vnni: avx2_fma && std::is_x86_feature_detected!("avxvnni"),
+        dotprod: false,
+    }
 }
 
-#[cfg(not(target_arch = "x86_64"))]
-fn detect_isa() -> (bool, bool, bool, bool) {
-    (false, false, false, false)
+#[cfg(target_arch = "aarch64")]
+fn detect_isa() -> Isa {
+    Isa {
+        dotprod: std::arch::is_aarch64_feature_detected!("dotprod"),
+        ..Isa::default()
+    }
+}
+
+#[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+fn detect_isa() -> Isa {
+    Isa::default()
 }
 
 /// Asks Linux for the AMX tile-data state component; without it the first

@@ -10,6 +10,11 @@ pub enum Precision {
     /// bf16 weights and activations (rounded to nearest even), f32
     /// accumulation: fast mode.
     Bf16,
+    /// int8 weights (symmetric, one scale per output channel, quantized
+    /// once at load) times int8 activations (symmetric, one scale per row,
+    /// quantized on every call), summed exactly in i32 and finished in
+    /// f32: int8 mode (W8A8).
+    Int8,
 }
 
 impl fmt::Display for Precision {
@@ -17,6 +22,7 @@ impl fmt::Display for Precision {
         f.write_str(match self {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
+            Precision::Int8 => "int8",
         })
     }
 }
@@ -53,11 +59,23 @@ pub enum Kernel {
     Bf16Avx2,
     /// bf16-rounded weights and activations, multiplied by `gemm` in f32.
     Bf16Portable,
+    /// int8 on AMX-INT8 `tdpbssd` tiles (s8 x s8).
+    Int8Amx,
+    /// int8 on AVX-512 VNNI `vpdpbusd` zmm (u8 `a + 128` x s8).
+    Int8Avx512Vnni,
+    /// int8 on AVX-VNNI `vpdpbusd` ymm (u8 `a + 128` x s8).
+    Int8AvxVnni,
+    /// int8 on AVX2 `vpmaddubsw` + `vpmaddwd` (u8 `|a|` x s8 `w * sign a`).
+    Int8Avx2,
+    /// int8 on NEON `sdot` (aarch64 with the dotprod extension).
+    Int8Neon,
+    /// int8 in scalar i32 arithmetic (every target).
+    Int8Portable,
 }
 
 impl Kernel {
     /// Every kernel, in order of preference within each precision.
-    pub const ALL: [Kernel; 8] = [
+    pub const ALL: [Kernel; 14] = [
         Kernel::F32AmxSplit,
         Kernel::F32Avx512,
         Kernel::F32Avx2,
@@ -66,6 +84,12 @@ impl Kernel {
         Kernel::Bf16Avx512,
         Kernel::Bf16Avx2,
         Kernel::Bf16Portable,
+        Kernel::Int8Amx,
+        Kernel::Int8Avx512Vnni,
+        Kernel::Int8AvxVnni,
+        Kernel::Int8Avx2,
+        Kernel::Int8Neon,
+        Kernel::Int8Portable,
     ];
 
     /// The precision this kernel computes in.
@@ -77,6 +101,12 @@ impl Kernel {
             Kernel::Bf16Amx | Kernel::Bf16Avx512 | Kernel::Bf16Avx2 | Kernel::Bf16Portable => {
                 Precision::Bf16
             }
+            Kernel::Int8Amx
+            | Kernel::Int8Avx512Vnni
+            | Kernel::Int8AvxVnni
+            | Kernel::Int8Avx2
+            | Kernel::Int8Neon
+            | Kernel::Int8Portable => Precision::Int8,
         }
     }
 
@@ -91,6 +121,12 @@ impl Kernel {
             Kernel::Bf16Avx512 => "bf16-avx512",
             Kernel::Bf16Avx2 => "bf16-avx2",
             Kernel::Bf16Portable => "bf16-portable",
+            Kernel::Int8Amx => "int8-amx",
+            Kernel::Int8Avx512Vnni => "int8-avx512vnni",
+            Kernel::Int8AvxVnni => "int8-avxvnni",
+            Kernel::Int8Avx2 => "int8-avx2",
+            Kernel::Int8Neon => "int8-neon",
+            Kernel::Int8Portable => "int8-portable",
         }
     }
 }

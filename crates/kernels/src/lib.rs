@@ -31,7 +31,11 @@
 //! runs AMX `tdpbf16ps` where the CPU has AMX (and AVX-512F) and Linux
 //! grants the tile state, else computes in f32 on the bf16-rounded numbers
 //! (AVX-512, AVX2 or portable), which gives AMX's numbers up to f32
-//! summation order.
+//! summation order. [`Precision::Int8`] (int8 mode, W8A8: int8 weights per
+//! output channel, int8 activations per row, exact i32 sums, f32 finish;
+//! see [`int8`]) runs AMX-INT8, AVX-512 VNNI, AVX-VNNI, AVX2, NEON `sdot`
+//! or portable scalar code, the first the CPU has; every int8 kernel gives
+//! the same bits.
 //!
 //! ```
 //! use mgdt_kernels::{Epilogue, Input, Output, PackedLinear, Pool, Precision};

@@ -7,6 +7,7 @@ use std::fmt;
 use crate::amx::{Input as AmxInput, Output as AmxOutput};
 use crate::bf16::round_to_bf16;
 use crate::cpu::cpu_features;
+use crate::int8::QuantLinear;
 use crate::kind::{Epilogue, Kernel, KernelError, Precision};
 use crate::pool::Pool;
 use crate::scratch::AVec;
@@ -22,6 +23,9 @@ enum Weights {
     /// AMX B-tile layout, bf16 bits (three parts per weight for
     /// `F32AmxSplit`).
     Amx(AVec<u16>),
+    /// int8 per output channel, in the int8 kernels' panels (they read
+    /// f32 rows and quantize them per row on the way in).
+    Int8(QuantLinear),
 }
 
 /// A linear layer `x @ w + b` with its weights packed once for one kernel.
@@ -118,6 +122,12 @@ impl PackedLinear {
             }
             Kernel::Bf16Amx => Weights::Amx(amx::pack_weights::<1>(w, k, n)),
             Kernel::F32AmxSplit => Weights::Amx(amx::pack_weights::<3>(w, k, n)),
+            Kernel::Int8Amx
+            | Kernel::Int8Avx512Vnni
+            | Kernel::Int8AvxVnni
+            | Kernel::Int8Avx2
+            | Kernel::Int8Neon
+            | Kernel::Int8Portable => Weights::Int8(QuantLinear::new(w, b, k, n, kernel)),
         };
         PackedLinear {
             k,
@@ -155,6 +165,7 @@ impl PackedLinear {
             Weights::Avx512(v) | Weights::Avx2(v) => v.len() * 4,
             Weights::RowMajor(v) => v.len() * 4,
             Weights::Amx(v) => v.len() * 2,
+            Weights::Int8(q) => q.weight_bytes(),
         }
     }
 
@@ -256,6 +267,7 @@ impl PackedLinear {
             return;
         }
         match (&self.weights, self.kernel) {
+            (Weights::Int8(q), _) => q.forward(x, m, out, pool, epi),
             #[cfg(target_arch = "x86_64")]
             (Weights::Avx512(p), kernel) => {
                 let round = kernel == Kernel::Bf16Avx512;
@@ -559,8 +571,8 @@ pub enum Output<'a> {
 
 /// A matmul input laid out once for the kernel that reads it
 /// ([`Input::Fill`], [`Output::Staged`], read as [`Input::Staged`]): f32
-/// rows for the FMA kernels,
-/// bf16 AMX tiles for the AMX ones. Its buffers only grow, so a reused
+/// rows for the FMA and int8 kernels (int8 quantizes each row as it packs
+/// it), bf16 AMX tiles for the AMX ones. Its buffers only grow, so a reused
 /// `Staged` allocates nothing in the steady state.
 ///
 /// ```

@@ -4,7 +4,8 @@
 //! A kernel test on a CPU without AMX, AVX-512 or AVX2 prints `SKIPPED` and
 //! passes, so a suite run on the wrong machine looks green. On a machine
 //! known to have the units, set [`REQUIRE_ISA_VAR`] to the instruction sets
-//! that must run (`MTRO_REQUIRE_ISA=amx,avx512,avx2`, or `all`): every skip
+//! that must run (`MTRO_REQUIRE_ISA=amx,avx512,avx2`, or `all` for every x86
+//! set): every skip
 //! site calls [`skip_or_fail`], which then panics instead of skipping.
 //!
 //! ```
@@ -18,8 +19,9 @@ use std::fmt;
 use crate::Kernel;
 
 /// The environment variable that lists the instruction sets a test run
-/// requires: a comma-separated list of `amx`, `avx512`, `avx2` (case and
-/// spaces ignored), or `all`. Unset or empty requires none.
+/// requires: a comma-separated list of `amx`, `avx512`, `avx512vnni`,
+/// `avxvnni`, `avx2`, `dotprod` (case and spaces ignored), or `all` (every
+/// x86 set). Unset or empty requires none.
 pub const REQUIRE_ISA_VAR: &str = "MTRO_REQUIRE_ISA";
 
 /// An instruction set some kernel tests need.
@@ -31,18 +33,43 @@ pub enum Isa {
     Avx512,
     /// AVX2 + FMA.
     Avx2,
+    /// AVX-512F with AVX512-VNNI (`vpdpbusd` zmm).
+    Avx512Vnni,
+    /// AVX-VNNI (`vpdpbusd` ymm).
+    AvxVnni,
+    /// The aarch64 dotprod extension (`sdot`).
+    Dotprod,
 }
 
 impl Isa {
-    /// Every instruction set, as `all` names them.
-    pub const ALL: [Isa; 3] = [Isa::Amx, Isa::Avx512, Isa::Avx2];
+    /// Every x86 instruction set, as `all` names them.
+    pub const ALL: [Isa; 5] = [
+        Isa::Amx,
+        Isa::Avx512,
+        Isa::Avx2,
+        Isa::Avx512Vnni,
+        Isa::AvxVnni,
+    ];
 
-    /// The name used in [`REQUIRE_ISA_VAR`] (`amx`, `avx512`, `avx2`).
+    /// Every name [`parse_required`] accepts besides `all`.
+    const NAMED: [Isa; 6] = [
+        Isa::Amx,
+        Isa::Avx512,
+        Isa::Avx2,
+        Isa::Avx512Vnni,
+        Isa::AvxVnni,
+        Isa::Dotprod,
+    ];
+
+    /// The name used in [`REQUIRE_ISA_VAR`] (`amx`, `avx512`, `avx2`, ...).
     pub fn name(self) -> &'static str {
         match self {
             Isa::Amx => "amx",
             Isa::Avx512 => "avx512",
             Isa::Avx2 => "avx2",
+            Isa::Avx512Vnni => "avx512vnni",
+            Isa::AvxVnni => "avxvnni",
+            Isa::Dotprod => "dotprod",
         }
     }
 
@@ -50,10 +77,13 @@ impl Isa {
     /// portable kernels, which run everywhere.
     pub fn of_kernel(kernel: Kernel) -> Option<Isa> {
         match kernel {
-            Kernel::F32AmxSplit | Kernel::Bf16Amx => Some(Isa::Amx),
+            Kernel::F32AmxSplit | Kernel::Bf16Amx | Kernel::Int8Amx => Some(Isa::Amx),
             Kernel::F32Avx512 | Kernel::Bf16Avx512 => Some(Isa::Avx512),
-            Kernel::F32Avx2 | Kernel::Bf16Avx2 => Some(Isa::Avx2),
-            Kernel::F32Portable | Kernel::Bf16Portable => None,
+            Kernel::F32Avx2 | Kernel::Bf16Avx2 | Kernel::Int8Avx2 => Some(Isa::Avx2),
+            Kernel::Int8Avx512Vnni => Some(Isa::Avx512Vnni),
+            Kernel::Int8AvxVnni => Some(Isa::AvxVnni),
+            Kernel::Int8Neon => Some(Isa::Dotprod),
+            Kernel::F32Portable | Kernel::Bf16Portable | Kernel::Int8Portable => None,
         }
     }
 }
@@ -73,12 +103,13 @@ pub fn parse_required(value: &str) -> Result<Vec<Isa>, String> {
         let isas: Vec<Isa> = if entry == "all" {
             Isa::ALL.to_vec()
         } else {
-            match Isa::ALL.into_iter().find(|i| i.name() == entry) {
+            match Isa::NAMED.into_iter().find(|i| i.name() == entry) {
                 Some(i) => vec![i],
                 None => {
                     return Err(format!(
                         "{REQUIRE_ISA_VAR}: unknown instruction set {entry:?} in {value:?}; \
-                         expected a comma-separated list of amx, avx512, avx2, or all"
+                         expected a comma-separated list of amx, avx512, avx2, avx512vnni, \
+                         avxvnni, dotprod, or all"
                     ))
                 }
             }
@@ -177,6 +208,11 @@ mod tests {
         assert_eq!(Isa::of_kernel(Kernel::Bf16Avx2), Some(Isa::Avx2));
         assert_eq!(Isa::of_kernel(Kernel::F32Portable), None);
         assert_eq!(Isa::of_kernel(Kernel::Bf16Portable), None);
+        assert_eq!(Isa::of_kernel(Kernel::Int8Amx), Some(Isa::Amx));
+        assert_eq!(Isa::of_kernel(Kernel::Int8AvxVnni), Some(Isa::AvxVnni));
+        assert_eq!(Isa::of_kernel(Kernel::Int8Neon), Some(Isa::Dotprod));
+        assert_eq!(Isa::of_kernel(Kernel::Int8Portable), None);
+        assert_eq!(parse_required("dotprod").unwrap(), vec![Isa::Dotprod]);
     }
 
     #[test]

@@ -182,6 +182,9 @@ fn check_kernel(kernel: Kernel) -> bool {
                     "{kernel} {shape}: error vs f32 {e_f32:.3e} > {BF16_VS_F32_TOL:e} x scale"
                 );
             }
+            mgdt_kernels::Precision::Int8 => {
+                unreachable!("the int8 kernels' accuracy is tested in tests/int8.rs")
+            }
         }
     }
     true

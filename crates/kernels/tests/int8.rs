@@ -1,33 +1,39 @@
-//! The int8 (W8A8) layer: every integer kernel against a scalar i32
-//! reference with exact equality, the f32 finish against an f64
-//! computation of the dequantized product, and the whole layer against
-//! the f32 product within the quantization error.
+//! The int8 (W8A8) precision of [`PackedLinear`]: the f32 finish against
+//! an f64 computation of the dequantized product, every kernel and thread
+//! count giving the same bits, the whole layer against the f32 product
+//! within the quantization error. (Each kernel's integer core is held to
+//! a scalar i32 reference with exact equality by the crate's unit tests,
+//! `src/int8/core_tests.rs`.)
 //!
-//! A kernel this CPU lacks is skipped with a message ([`skip`]); the
-//! portable kernel runs everywhere and never skips.
+//! A kernel this CPU lacks is skipped with a message
+//! ([`mgdt_kernels::require_isa`]); the portable kernel never skips.
 
-use mgdt_kernels::int8::{quantize_row, quantize_weights, Int8Kernel, QuantLinear};
-use mgdt_kernels::{gelu_tanh, Epilogue, Pool};
+use mgdt_kernels::int8::{quantize_row, quantize_weights};
+use mgdt_kernels::require_isa::skip_kernel_or_fail;
+use mgdt_kernels::{
+    cpu_features, gelu_tanh, Epilogue, Input, Kernel, KernelError, Output, PackedLinear, Pool,
+    Precision, Staged,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// Reports a kernel test skipped because the CPU lacks the kernel. One
-/// place, so a later switch can turn skips into failures.
-fn skip(kernel: Int8Kernel, reason: &str) {
-    eprintln!("SKIPPED {kernel}: {reason}");
+fn int8_kernels() -> impl Iterator<Item = Kernel> {
+    Kernel::ALL
+        .into_iter()
+        .filter(|k| k.precision() == Precision::Int8)
 }
 
-/// The kernels this machine runs (the skipped ones reported).
-fn available() -> Vec<Int8Kernel> {
+/// The int8 kernels this machine runs (the skipped ones reported).
+fn available() -> Vec<Kernel> {
     let mut v = Vec::new();
-    for k in Int8Kernel::ALL {
-        match k.supported() {
+    for k in int8_kernels() {
+        match cpu_features().supports(k) {
             Ok(()) => v.push(k),
-            Err(reason) => skip(k, reason),
+            Err(reason) => skip_kernel_or_fail(k, &format!("{k} layer test"), reason),
         }
     }
     assert!(
-        v.contains(&Int8Kernel::Portable),
+        v.contains(&Kernel::Int8Portable),
         "the portable kernel must always run"
     );
     v
@@ -44,15 +50,14 @@ fn gaussian(rng: &mut ChaCha8Rng, len: usize, sd: f32) -> Vec<f32> {
         .collect()
 }
 
-/// `sum_k a[i, k] * q[k, j]` in i64, checked to fit i32.
-fn reference_i32(a: &[i8], q: &[i8], m: usize, k: usize, n: usize) -> Vec<i32> {
-    let mut out = vec![0i32; m * n];
+/// `sum_k a[i, k] * q[k, j]` in i64.
+fn reference_i64(a: &[i8], q: &[i8], m: usize, k: usize, n: usize) -> Vec<i64> {
+    let mut out = vec![0i64; m * n];
     for i in 0..m {
         for j in 0..n {
-            let s: i64 = (0..k)
+            out[i * n + j] = (0..k)
                 .map(|p| i64::from(a[i * k + p]) * i64::from(q[p * n + j]))
                 .sum();
-            out[i * n + j] = i32::try_from(s).expect("reference sum fits i32");
         }
     }
     out
@@ -74,79 +79,8 @@ const SHAPES: [(usize, usize, usize); 10] = [
     (113, 5120, 48),
 ];
 
-#[test]
-fn integer_core_is_exact_for_every_kernel() {
-    let mut rng = ChaCha8Rng::seed_from_u64(19);
-    let pools: Vec<Pool> = [1, 2, 3].iter().map(|&t| Pool::new(t).unwrap()).collect();
-    for kernel in available() {
-        for &(m, k, n) in &SHAPES {
-            let w = gaussian(&mut rng, k * n, 0.02);
-            let (q, _) = quantize_weights(&w, k, n);
-            // Any i8, -128 included (the AVX2 proof allows |a| <= 128).
-            let a: Vec<i8> = (0..m * k).map(|_| rng.random::<i8>()).collect();
-            let want = reference_i32(&a, &q, m, k, n);
-            let layer = QuantLinear::with_kernel(&w, None, k, n, kernel).unwrap();
-            for pool in &pools {
-                let mut got = vec![7i32; m * n];
-                layer.gemm_i32(&a, m, &mut got, pool);
-                assert!(
-                    got == want,
-                    "{kernel} m={m} k={k} n={n} threads={}: first mismatch at {:?}",
-                    pool.threads(),
-                    got.iter().zip(&want).position(|(g, w)| g != w)
-                );
-            }
-        }
-    }
-}
-
-/// The largest sums the kernels can meet: every pair of products at
-/// +-128 x +-127 with the same sign (the bound of the AVX2 kernel's i16
-/// pair sums), over the longest K of the model and over K = MAX_K.
-#[test]
-fn extreme_operands_do_not_saturate() {
-    let pool = Pool::new(2).unwrap();
-    for kernel in available() {
-        for k in [5120, mgdt_kernels::int8::MAX_K] {
-            let n = 32;
-            // Columns alternate all +1 / all -1 weights (quantized to +-127)
-            // and mixed signs.
-            let w: Vec<f32> = (0..k * n)
-                .map(|i| {
-                    let (p, j) = (i / n, i % n);
-                    match j % 4 {
-                        0 => 1.0,
-                        1 => -1.0,
-                        2 => {
-                            if p % 2 == 0 {
-                                1.0
-                            } else {
-                                -1.0
-                            }
-                        }
-                        _ => {
-                            if (p / 2) % 2 == 0 {
-                                -1.0
-                            } else {
-                                1.0
-                            }
-                        }
-                    }
-                })
-                .collect();
-            let (q, _) = quantize_weights(&w, k, n);
-            assert!(q.iter().all(|&v| v == 127 || v == -127));
-            for fill in [[-128i8, -128], [127, 127], [-128, 127], [127, -128]] {
-                let m = 5;
-                let a: Vec<i8> = (0..m * k).map(|i| fill[(i % k) % 2]).collect();
-                let want = reference_i32(&a, &q, m, k, n);
-                let layer = QuantLinear::with_kernel(&w, None, k, n, kernel).unwrap();
-                let mut got = vec![0i32; m * n];
-                layer.gemm_i32(&a, m, &mut got, &pool);
-                assert_eq!(got, want, "{kernel} k={k} activations {fill:?}");
-            }
-        }
-    }
+fn run(l: &PackedLinear, x: &[f32], out: &mut [f32], pool: &Pool, epi: Epilogue) {
+    l.run(Input::Rows(x), Output::Rows(out), epi, pool);
 }
 
 /// The f32 finish: `acc as f32 * (s_row * s_col) + b` is within 3 f32
@@ -169,13 +103,13 @@ fn dequantized_epilogue_matches_f64() {
         let rs: Vec<f32> = (0..m)
             .map(|i| quantize_row(&x[i * k..(i + 1) * k], &mut a[i * k..(i + 1) * k]))
             .collect();
-        let acc = reference_i32(&a, &q, m, k, n);
-        let portable = QuantLinear::with_kernel(&w, Some(&b), k, n, Int8Kernel::Portable).unwrap();
+        let acc = reference_i64(&a, &q, m, k, n);
+        let portable = PackedLinear::with_kernel(&w, Some(&b), k, n, Kernel::Int8Portable).unwrap();
         let mut store = vec![0.0f32; m * n];
-        portable.forward(&x, m, &mut store, &pools[0], Epilogue::Store);
+        run(&portable, &x, &mut store, &pools[0], Epilogue::Store);
         for i in 0..m {
             for j in 0..n {
-                let exact = f64::from(acc[i * n + j]) * f64::from(rs[i]) * f64::from(cs[j]);
+                let exact = acc[i * n + j] as f64 * f64::from(rs[i]) * f64::from(cs[j]);
                 let want = exact + f64::from(b[j]);
                 let bound =
                     3.0 * f64::from(f32::EPSILON / 2.0) * (exact.abs() + want.abs()) + 1e-30;
@@ -188,17 +122,17 @@ fn dequantized_epilogue_matches_f64() {
         }
         let resid = gaussian(&mut rng, m * n, 10.0);
         for &kernel in &kernels {
-            let layer = QuantLinear::with_kernel(&w, Some(&b), k, n, kernel).unwrap();
+            let layer = PackedLinear::with_kernel(&w, Some(&b), k, n, kernel).unwrap();
             for pool in &pools {
                 let mut s = vec![0.0f32; m * n];
-                layer.forward(&x, m, &mut s, pool, Epilogue::Store);
+                run(&layer, &x, &mut s, pool, Epilogue::Store);
                 assert_eq!(s, store, "{kernel} Store, threads {}", pool.threads());
                 let mut g = vec![0.0f32; m * n];
-                layer.forward(&x, m, &mut g, pool, Epilogue::Gelu);
+                run(&layer, &x, &mut g, pool, Epilogue::Gelu);
                 let want_g: Vec<f32> = store.iter().map(|&v| gelu_tanh(v)).collect();
                 assert_eq!(g, want_g, "{kernel} Gelu");
                 let mut r = resid.clone();
-                layer.forward(&x, m, &mut r, pool, Epilogue::AddTo);
+                run(&layer, &x, &mut r, pool, Epilogue::AddTo);
                 let want_r: Vec<f32> = resid.iter().zip(&store).map(|(&h, &v)| h + v).collect();
                 assert_eq!(r, want_r, "{kernel} AddTo");
             }
@@ -221,9 +155,9 @@ fn layer_is_close_to_f32() {
     for &(m, k, n) in &[(16usize, 1280usize, 256usize), (8, 5120, 128)] {
         let w = gaussian(&mut rng, k * n, 0.02);
         let x = gaussian(&mut rng, m * k, 1.0);
-        let layer = QuantLinear::new(&w, None, k, n);
+        let layer = PackedLinear::new(&w, None, k, n, Precision::Int8);
         let mut got = vec![0.0f32; m * n];
-        layer.forward(&x, m, &mut got, &pool, Epilogue::Store);
+        run(&layer, &x, &mut got, &pool, Epilogue::Store);
         let (mut num, mut den) = (0f64, 0f64);
         for i in 0..m {
             for j in 0..n {
@@ -261,9 +195,9 @@ fn layer_is_close_to_f32() {
         .collect();
     let x: Vec<f32> = qa.iter().map(|&v| v as f32 / 127.0).collect();
     let w: Vec<f32> = qw.iter().map(|&v| v as f32 / 127.0).collect();
-    let layer = QuantLinear::new(&w, None, k, n);
+    let layer = PackedLinear::new(&w, None, k, n, Precision::Int8);
     let mut got = vec![0.0f32; m * n];
-    layer.forward(&x, m, &mut got, &pool, Epilogue::Store);
+    run(&layer, &x, &mut got, &pool, Epilogue::Store);
     for i in 0..m {
         for j in 0..n {
             let want: f64 = (0..k)
@@ -293,9 +227,9 @@ fn zero_rows_and_columns_give_the_bias() {
     let mut x = vec![1.0f32; m * k];
     x[2 * k..3 * k].fill(0.0); // row 2 all zero: scale 0
     for kernel in available() {
-        let layer = QuantLinear::with_kernel(&w, Some(&b), k, n, kernel).unwrap();
+        let layer = PackedLinear::with_kernel(&w, Some(&b), k, n, kernel).unwrap();
         let mut out = vec![f32::NAN; m * n];
-        layer.forward(&x, m, &mut out, &pool, Epilogue::Store);
+        run(&layer, &x, &mut out, &pool, Epilogue::Store);
         for i in 0..m {
             for j in 0..n {
                 let want = if i == 2 || j == 3 {
@@ -310,7 +244,7 @@ fn zero_rows_and_columns_give_the_bias() {
             }
         }
         // No rows: nothing written, no panic.
-        layer.forward(&[], 0, &mut [], &pool, Epilogue::Store);
+        run(&layer, &[], &mut [], &pool, Epilogue::Store);
     }
 }
 
@@ -333,9 +267,10 @@ fn quantize_row_follows_its_definition() {
 
 #[test]
 fn unsupported_kernels_are_refused_with_a_reason() {
-    for kernel in Int8Kernel::ALL {
-        if let Err(reason) = kernel.supported() {
-            let e = QuantLinear::with_kernel(&[1.0], None, 1, 1, kernel).unwrap_err();
+    for kernel in int8_kernels() {
+        if let Err(reason) = cpu_features().supports(kernel) {
+            let e = PackedLinear::with_kernel(&[1.0], None, 1, 1, kernel).unwrap_err();
+            assert!(matches!(e, KernelError::Unsupported { kernel: k, .. } if k == kernel));
             let text = e.to_string();
             assert!(
                 text.contains(kernel.name()) && text.contains(reason),
@@ -343,6 +278,50 @@ fn unsupported_kernels_are_refused_with_a_reason() {
             );
         }
     }
-    assert_eq!(Int8Kernel::Portable.supported(), Ok(()));
-    assert!(Int8Kernel::best().supported().is_ok());
+    assert_eq!(cpu_features().supports(Kernel::Int8Portable), Ok(()));
+    let best = cpu_features().kernel_for(Precision::Int8);
+    assert_eq!(best.precision(), Precision::Int8);
+    assert!(cpu_features().supports(best).is_ok());
+}
+
+/// The staged routes (rows made by `Fill`, an up projection staged for
+/// the down projection) give the bits of the plain rows-to-rows products,
+/// as for the other precisions.
+#[test]
+fn staged_routes_equal_the_rows_route() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let pool = Pool::new(2).unwrap();
+    let (m, k, n, n2) = (37, 200, 130, 70);
+    let w1 = gaussian(&mut rng, k * n, 0.05);
+    let w2 = gaussian(&mut rng, n * n2, 0.05);
+    let b1 = gaussian(&mut rng, n, 0.1);
+    let x = gaussian(&mut rng, m * k, 1.0);
+    for kernel in available() {
+        let up = PackedLinear::with_kernel(&w1, Some(&b1), k, n, kernel).unwrap();
+        let down = PackedLinear::with_kernel(&w2, None, n, n2, kernel).unwrap();
+        let mut hidden = vec![0.0f32; m * n];
+        run(&up, &x, &mut hidden, &pool, Epilogue::Gelu);
+        let mut want = vec![0.0f32; m * n2];
+        run(&down, &hidden, &mut want, &pool, Epilogue::Store);
+        let (mut xs, mut hs) = (Staged::default(), Staged::default());
+        let fill = |i: usize, row: &mut [f32]| row.copy_from_slice(&x[i * k..(i + 1) * k]);
+        let input = Input::Fill {
+            rows: m,
+            fill: &fill,
+            staged: &mut xs,
+        };
+        let output = Output::Staged {
+            next: &down,
+            staged: &mut hs,
+        };
+        up.run(input, output, Epilogue::Gelu, &pool);
+        let mut got = vec![0.0f32; m * n2];
+        down.run(
+            Input::Staged(&hs),
+            Output::Rows(&mut got),
+            Epilogue::Store,
+            &pool,
+        );
+        assert_eq!(got, want, "{kernel}");
+    }
 }

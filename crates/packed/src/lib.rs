@@ -18,7 +18,11 @@
 //!
 //! [`Precision::F32`] is exact (within 1e-4 of the reference),
 //! [`Precision::Bf16`] the fast mode (bf16 weights and activations, f32
-//! accumulation; on AMX the policy passes' attention multiplies in bf16 too).
+//! accumulation; on AMX the policy passes' attention multiplies in bf16 too),
+//! [`Precision::Int8`] the int8 mode (the blocks' matmuls W8A8: int8
+//! weights per output channel, int8 activations per row, exact i32 sums;
+//! the patch embedding, the heads, LayerNorm, softmax, attention and the
+//! residual stream stay f32).
 
 mod cache;
 mod embed;

@@ -81,6 +81,8 @@ pub struct PackedModel {
     pub(crate) act: PackedLinear,
     pub(crate) rew: Option<PackedLinear>,
     pub(crate) pool: Pool,
+    /// The kernel of the transformer blocks' matmuls.
+    pub(crate) kernel: Kernel,
     /// Reused buffers of the passes.
     pub(crate) workspace: Mutex<Workspace>,
 }
@@ -93,8 +95,10 @@ impl PackedModel {
         Self::with_kernel(weights, cpu_features().kernel_for(precision), threads)
     }
 
-    /// As [`Self::new`] with every matmul on `kernel` (tests and benchmarks
-    /// that pin one).
+    /// As [`Self::new`] with the matmuls on `kernel` (tests and benchmarks
+    /// that pin one). An int8 kernel runs the transformer blocks' matmuls;
+    /// the patch embedding and the heads stay on the CPU's f32 kernel
+    /// (they are under 0.2% of the work).
     pub fn with_kernel(weights: &Weights, kernel: Kernel, threads: usize) -> Result<Self> {
         let c = weights.config().clone();
         if c.key_size > MAX_KEY_SIZE {
@@ -110,11 +114,14 @@ impl PackedModel {
         .map_err(|e| Error::Runtime(format!("cannot start the matmul worker threads: {e}")))?;
         // The reference model names and shapes every tensor; pack from it.
         let model = MultiGameDecisionTransformer::new(weights)?;
-        let pack = |l: &mgdt::Linear| -> Result<PackedLinear> {
+        let pack_for = |l: &mgdt::Linear, kernel: Kernel| -> Result<PackedLinear> {
             let (k, n) = l.weight().dims2()?;
             let w: Vec<f32> = l.weight().flatten_all()?.to_vec1()?;
             packed(&w, &l.bias().to_vec1::<f32>()?, k, n, kernel)
         };
+        let pack = |l: &mgdt::Linear| pack_for(l, kernel);
+        let outer = head_kernel(kernel);
+        let pack_outer = |l: &mgdt::Linear| pack_for(l, outer);
         let blocks = model
             .blocks()
             .iter()
@@ -151,7 +158,7 @@ impl PackedModel {
             |t: &candle_core::Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1()?) };
         let (ret, act, rew) = e.tables();
         let embed = Embeddings {
-            image_emb: pack(e.image_emb())?,
+            image_emb: pack_outer(e.image_emb())?,
             image_pos_enc: flat(e.image_pos_enc())?,
             ret: flat(ret)?,
             act: flat(act)?,
@@ -164,10 +171,11 @@ impl PackedModel {
             embed,
             blocks,
             ln_f: Norm::new(model.final_norm())?,
-            ret: pack(ret_linear)?,
-            act: pack(act_linear)?,
-            rew: rew_linear.map(&pack).transpose()?,
+            ret: pack_outer(ret_linear)?,
+            act: pack_outer(act_linear)?,
+            rew: rew_linear.map(&pack_outer).transpose()?,
             pool,
+            kernel,
             workspace: Mutex::default(),
             config: c,
         })
@@ -178,14 +186,27 @@ impl PackedModel {
         &self.config
     }
 
-    /// The kernel the weight matmuls run on.
+    /// The kernel the transformer blocks' weight matmuls run on.
     pub fn kernel(&self) -> Kernel {
-        self.embed.image_emb.kernel()
+        self.kernel
     }
 
     /// The precision of the weight matmuls.
     pub fn precision(&self) -> Precision {
         self.kernel().precision()
+    }
+}
+
+/// The kernel of the patch embedding and the heads for blocks on `kernel`:
+/// the same, except in int8 mode, where they stay f32. They are under 0.2%
+/// of a step's multiply-adds (200M: 196 x 1280 per patch row and 1280 x
+/// (120 + 18) per head row, against 10 x 19.7M per token in the blocks),
+/// so int8 would save nothing measurable, and keeping them f32 spares the
+/// raw pixels' and the logits' layers a quantization error.
+pub(crate) fn head_kernel(kernel: Kernel) -> Kernel {
+    match kernel.precision() {
+        Precision::Int8 => cpu_features().kernel_for(Precision::F32),
+        _ => kernel,
     }
 }
 

@@ -80,7 +80,8 @@ struct Args {
     #[arg(long, default_value = "1", value_parser = parse_batches)]
     batch: Batches,
     /// Matmul modes, comma-separated: exact (packed f32), fast (packed bf16,
-    /// AMX where present), candle (candle's own matmul, the plain baseline).
+    /// AMX where present), int8 (packed W8A8 blocks), candle (candle's own
+    /// matmul, the plain baseline).
     #[arg(long, default_value = "exact,fast", value_parser = parse_modes)]
     mode: Modes,
     /// Timed steps per (mode, batch).
@@ -99,9 +100,10 @@ struct Args {
     /// Also write the results as JSON to this file.
     #[arg(long, value_name = "OUT")]
     json: Option<PathBuf>,
-    /// After the timings, compare the fast mode against the exact mode on
-    /// this many pseudo-random windows of the same weights (max abs logit
-    /// error, KL of the return and action distributions); 0 skips it.
+    /// After the timings, compare the fast and the int8 modes against the
+    /// exact mode on this many pseudo-random windows of the same weights
+    /// (max abs logit error, KL of the return and action distributions); 0
+    /// skips it.
     #[arg(long, default_value_t = 0, value_name = "WINDOWS")]
     accuracy: usize,
 }
@@ -133,7 +135,7 @@ fn parse_modes(s: &str) -> std::result::Result<Modes, String> {
             Some(m) if !out.contains(&m) => out.push(m),
             Some(_) => return Err(format!("mode {part:?} is listed twice in {s:?}")),
             None => {
-                let want = "expected comma-separated modes from exact, fast, candle";
+                let want = "expected comma-separated modes from exact, fast, int8, candle";
                 return Err(format!("{want}; found {part:?} in {s:?}"));
             }
         }
@@ -279,10 +281,16 @@ fn run(args: Args) -> Result<()> {
             PackedModel::new(&weights, precision, args.threads)
                 .with_context(|| format!("building the {precision} model for --accuracy"))
         };
-        let (exact, fast) = (model(Precision::F32)?, model(Precision::Bf16)?);
+        let exact = model(Precision::F32)?;
+        let mut out = Vec::new();
+        for (name, precision) in [("fast", Precision::Bf16), ("int8", Precision::Int8)] {
+            let other = model(precision)?;
+            let a = measure::accuracy(&exact, &other, args.accuracy, args.seed)
+                .with_context(|| format!("--accuracy ({name})"))?;
+            out.push((name, a));
+        }
         drop(weights);
-        let a = measure::accuracy(&exact, &fast, args.accuracy, args.seed).context("--accuracy")?;
-        Some(a)
+        Some(out)
     } else {
         None
     };
@@ -313,10 +321,10 @@ fn run(args: Args) -> Result<()> {
     for r in &rows {
         println!("{r}");
     }
-    if let Some(a) = &accuracy {
+    for (name, a) in accuracy.iter().flatten() {
         println!(
-            "fast vs exact on {} windows: max abs logit error return {:.2e}, action {:.2e}; \
-             max KL(exact || fast): return softmax {:.2e}, action softmax {:.2e}, \
+            "{name} vs exact on {} windows: max abs logit error return {:.2e}, action {:.2e}; \
+             max KL(exact || {name}): return softmax {:.2e}, action softmax {:.2e}, \
              top-50% action distribution {:.2e} (kept sets differ in {} of {} windows)",
             a.windows,
             a.max_abs_return_logit,
@@ -345,6 +353,7 @@ fn run(args: Args) -> Result<()> {
                 "amx_permitted": cpu.amx_permitted,
                 "f32_kernel": cpu.f32_kernel.name(),
                 "bf16_kernel": cpu.bf16_kernel.name(),
+                "int8_kernel": cpu.int8_kernel.name(),
                 "summary": cpu.to_string(),
             },
             "model": {
@@ -360,7 +369,8 @@ fn run(args: Args) -> Result<()> {
             "game": args.game,
             "seed": args.seed,
             "results": results,
-            "fast_vs_exact": accuracy,
+            "fast_vs_exact": accuracy.as_ref().map(|a| &a[0].1),
+            "int8_vs_exact": accuracy.as_ref().map(|a| &a[1].1),
         });
         let text = serde_json::to_string_pretty(&doc)?;
         mtro_cli::write_atomic(out, text.as_bytes())

@@ -101,6 +101,10 @@ pub enum Precision {
     /// Fast mode: bf16 weights and activations with f32 accumulation (AMX
     /// where the CPU has it); its measured accuracy cost is in the README.
     Bf16,
+    /// int8 mode (W8A8): the transformer blocks' matmuls on int8 weights
+    /// (per output channel) and int8 activations (per row) with exact i32
+    /// sums; its measured accuracy cost and speed are in the README.
+    Int8,
 }
 
 impl Precision {
@@ -109,6 +113,7 @@ impl Precision {
         match self {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
+            Precision::Int8 => "int8",
         }
     }
 
@@ -117,6 +122,7 @@ impl Precision {
         let precision = match self {
             Precision::F32 => mtro_engine::Precision::F32,
             Precision::Bf16 => mtro_engine::Precision::Bf16,
+            Precision::Int8 => mtro_engine::Precision::Int8,
         };
         mtro_engine::MatmulBackend::Packed { precision, threads }
     }

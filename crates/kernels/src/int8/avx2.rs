@@ -3,10 +3,10 @@
 //!
 //! Signedness: `vpmaddubsw` multiplies an unsigned byte by a signed one.
 //! The activations are quantized signed (`|a| <= 127` from
-//! [`super::quantize_row`]; [`super::QuantLinear::gemm_i32`] also allows
-//! -128) and the weights signed with `|w| <= 127` (never -128); the
-//! kernel feeds `|a|` as the unsigned operand and `w * sign(a)`
-//! (`vpsignb`) as the signed one, so each byte product is `a * w`.
+//! [`super::quantize_row`]; the integer-core tests also use -128) and the
+//! weights signed with `|w| <= 127` (never -128); the kernel feeds `|a|`
+//! as the unsigned operand and `w * sign(a)` (`vpsignb`) as the signed
+//! one, so each byte product is `a * w`.
 //!
 //! No saturation: each i16 lane is `|a0| w0' + |a1| w1'` with `|a| <= 128`
 //! and `|w'| = |w| <= 127`, so its magnitude is at most `2 * 128 * 127 =
@@ -23,22 +23,11 @@
 //! every latency), two weight vectors per group of four k, the ones
 //! vector and the row's two broadcasts: 14 of the 16 registers.
 
+// A `#[target_feature]` unsafe fn coerces to the `unsafe fn` pointer type.
 #[cfg(target_arch = "x86_64")]
-pub(super) const UKR: super::Ukr = ukr_entry;
+pub(super) const UKR: super::Ukr = ukr;
 #[cfg(not(target_arch = "x86_64"))]
 pub(super) const UKR: super::Ukr = super::portable::ukr;
-
-#[cfg(target_arch = "x86_64")]
-unsafe fn ukr_entry(
-    kq: usize,
-    a: *const u8,
-    a2: *const u8,
-    b: *const i8,
-    c: *mut i32,
-    first: bool,
-) {
-    ukr(kq, a, a2, b, c, first)
-}
 
 /// See [`super::Ukr`]; `a2` holds `|a|`.
 ///

@@ -9,22 +9,11 @@
 //! Block: 4 rows x 16 columns (one zmm per row), four accumulator sets
 //! over consecutive groups of four k: 16 independent chains.
 
+// A `#[target_feature]` unsafe fn coerces to the `unsafe fn` pointer type.
 #[cfg(target_arch = "x86_64")]
-pub(super) const UKR: super::Ukr = ukr_entry;
+pub(super) const UKR: super::Ukr = ukr;
 #[cfg(not(target_arch = "x86_64"))]
 pub(super) const UKR: super::Ukr = super::portable::ukr;
-
-#[cfg(target_arch = "x86_64")]
-unsafe fn ukr_entry(
-    kq: usize,
-    a: *const u8,
-    a2: *const u8,
-    b: *const i8,
-    c: *mut i32,
-    first: bool,
-) {
-    ukr(kq, a, a2, b, c, first)
-}
 
 /// See [`super::Ukr`]; `a2` holds `a + 128`, `kq` is a multiple of 4 (K
 /// is padded to a multiple of 64, K blocks are multiples of 16 groups).

@@ -11,22 +11,11 @@
 //! of four k): 16 independent `vpdpbusd` chains against its 5-cycle
 //! latency.
 
+// A `#[target_feature]` unsafe fn coerces to the `unsafe fn` pointer type.
 #[cfg(target_arch = "x86_64")]
-pub(super) const UKR: super::Ukr = ukr_entry;
+pub(super) const UKR: super::Ukr = ukr;
 #[cfg(not(target_arch = "x86_64"))]
 pub(super) const UKR: super::Ukr = super::portable::ukr;
-
-#[cfg(target_arch = "x86_64")]
-unsafe fn ukr_entry(
-    kq: usize,
-    a: *const u8,
-    a2: *const u8,
-    b: *const i8,
-    c: *mut i32,
-    first: bool,
-) {
-    ukr(kq, a, a2, b, c, first)
-}
 
 /// See [`super::Ukr`]; `a2` holds `a + 128`, `kq` is even (K is padded to
 /// a multiple of 64).

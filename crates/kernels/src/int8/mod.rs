@@ -1,50 +1,51 @@
-//! W8A8 linear layers: int8 weights (symmetric, one scale per output
-//! channel, quantized once) times int8 activations (symmetric, one scale
-//! per row, quantized on every call), accumulated exactly in i32 and
+//! W8A8 linear layers, the int8 kernels of [`crate::PackedLinear`]
+//! ([`crate::Precision::Int8`]): int8 weights (symmetric, one scale per
+//! output channel, quantized once) times int8 activations (symmetric, one
+//! scale per row, quantized on every call), accumulated exactly in i32 and
 //! finished in f32 (`acc * (row scale * column scale) + bias`, then the
-//! [`Epilogue`]).
+//! [`crate::Epilogue`]).
 //!
-//! [`QuantLinear`] is the layer; [`Int8Kernel`] names the integer kernels,
-//! one per instruction set, chosen at run time ([`Int8Kernel::best`]):
+//! One integer kernel per instruction set, chosen at run time
+//! ([`crate::CpuFeatures::kernel_for`]):
 //!
 //! | kernel | instruction | operands |
 //! |---|---|---|
-//! | [`Int8Kernel::Amx`] | `tdpbssd` (AMX-INT8) | s8 x s8 |
-//! | [`Int8Kernel::Avx512Vnni`] | `vpdpbusd` zmm | u8 (`a + 128`) x s8 |
-//! | [`Int8Kernel::AvxVnni`] | `vpdpbusd` ymm (VEX) | u8 (`a + 128`) x s8 |
-//! | [`Int8Kernel::Avx2`] | `vpsignb` + `vpmaddubsw` + `vpmaddwd` + `vpaddd` | u8 (`abs a`) x s8 (`w * sign a`) |
-//! | [`Int8Kernel::Neon`] | `sdot` (ARMv8.2 dotprod) | s8 x s8 |
-//! | [`Int8Kernel::Portable`] | scalar i32 | s8 x s8 |
+//! | [`Kernel::Int8Amx`] | `tdpbssd` (AMX-INT8) | s8 x s8 |
+//! | [`Kernel::Int8Avx512Vnni`] | `vpdpbusd` zmm | u8 (`a + 128`) x s8 |
+//! | [`Kernel::Int8AvxVnni`] | `vpdpbusd` ymm (VEX) | u8 (`a + 128`) x s8 |
+//! | [`Kernel::Int8Avx2`] | `vpsignb` + `vpmaddubsw` + `vpmaddwd` + `vpaddd` | u8 (`abs a`) x s8 (`w * sign a`) |
+//! | [`Kernel::Int8Neon`] | `sdot` (ARMv8.2 dotprod) | s8 x s8 |
+//! | [`Kernel::Int8Portable`] | scalar i32 | s8 x s8 |
 //!
 //! Every kernel computes the same integers `sum_k a[i, k] * w[k, j]`
 //! exactly (the `vpdpbusd` kernels subtract `128 * sum_k w[k, j]` again),
 //! and the f32 finish is the same code for all of them, so every kernel
-//! gives the same output bits for the same input.
+//! gives the same output bits for the same input. This module's public
+//! items are the two quantizers, so callers can reproduce the numbers.
 //!
 //! ```
-//! use mgdt_kernels::int8::QuantLinear;
-//! use mgdt_kernels::{Epilogue, Pool};
+//! use mgdt_kernels::{Epilogue, Input, Output, PackedLinear, Pool, Precision};
 //! let (k, n) = (4, 2);
 //! // w[k, n] row-major: column 0 sums the inputs, column 1 takes -x[3].
 //! let w = [1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, -1.0];
-//! let layer = QuantLinear::new(&w, Some(&[0.5, 0.0]), k, n);
+//! let layer = PackedLinear::new(&w, Some(&[0.5, 0.0]), k, n, Precision::Int8);
 //! let pool = Pool::new(2)?;
 //! let mut out = [0.0f32; 2];
-//! layer.forward(&[1.0, 2.0, 3.0, 4.0], 1, &mut out, &pool, Epilogue::Store);
+//! let x = [1.0, 2.0, 3.0, 4.0];
+//! layer.run(Input::Rows(&x), Output::Rows(&mut out), Epilogue::Store, &pool);
 //! // The weights lie on the int8 grid; x = [1, 2, 3, 4] rounds to
 //! // [32, 64, 95, 127] x 4/127, so out[0] = 10.516, out[1] = -4.
 //! assert!((out[0] - 10.5).abs() < 0.05 && (out[1] + 4.0).abs() < 0.05);
 //! # Ok::<(), mgdt_kernels::KernelError>(())
 //! ```
 
-use std::fmt;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use crate::activation::epilogue_row;
 use crate::pool::wait_until;
 use crate::scratch::AVec;
 use crate::util::SendPtr;
-use crate::{Epilogue, Pool};
+use crate::{Epilogue, Kernel, Pool};
 
 mod amx;
 mod avx2;
@@ -77,145 +78,13 @@ const KPAD: usize = 64;
 /// `K * 255 * 127`, which must stay below 2^31.
 pub const MAX_K: usize = 65_536;
 
-/// One integer kernel ([`QuantLinear::with_kernel`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Int8Kernel {
-    /// AMX-INT8 `tdpbssd` tiles (Sapphire Rapids and later).
-    Amx,
-    /// AVX-512 VNNI `vpdpbusd` on zmm (Ice Lake, Sapphire Rapids, Zen 4+).
-    Avx512Vnni,
-    /// AVX-VNNI `vpdpbusd` on ymm (Alder Lake and later, Zen 5).
-    AvxVnni,
-    /// AVX2 `vpmaddubsw` + `vpmaddwd` (every AVX2 CPU: Haswell+, Zen 1-3).
-    Avx2,
-    /// NEON `sdot` (aarch64 with the dotprod extension).
-    Neon,
-    /// Scalar i32 arithmetic: every target.
-    Portable,
-}
-
-impl Int8Kernel {
-    /// Every kernel, in order of preference.
-    pub const ALL: [Int8Kernel; 6] = [
-        Int8Kernel::Amx,
-        Int8Kernel::Avx512Vnni,
-        Int8Kernel::AvxVnni,
-        Int8Kernel::Avx2,
-        Int8Kernel::Neon,
-        Int8Kernel::Portable,
-    ];
-
-    /// A short stable name (`int8-avx2`, ...) for logs and JSON.
-    pub fn name(self) -> &'static str {
-        match self {
-            Int8Kernel::Amx => "int8-amx",
-            Int8Kernel::Avx512Vnni => "int8-avx512vnni",
-            Int8Kernel::AvxVnni => "int8-avxvnni",
-            Int8Kernel::Avx2 => "int8-avx2",
-            Int8Kernel::Neon => "int8-neon",
-            Int8Kernel::Portable => "int8-portable",
-        }
-    }
-
-    /// Whether this CPU (and OS) can run the kernel; `Err` says why not.
-    pub fn supported(self) -> Result<(), &'static str> {
-        isa::supported(self)
-    }
-
-    /// The first kernel of [`Int8Kernel::ALL`] this CPU runs.
-    pub fn best() -> Int8Kernel {
-        Int8Kernel::ALL
-            .into_iter()
-            .find(|k| k.supported().is_ok())
-            .unwrap_or(Int8Kernel::Portable)
-    }
-
-    /// How the activations are laid out for this kernel.
-    fn layout(self) -> ALayout {
-        match self {
-            Int8Kernel::Amx => ALayout::Tiles,
-            Int8Kernel::Avx2 => ALayout::Blocks(Second::Abs),
-            Int8Kernel::Avx512Vnni | Int8Kernel::AvxVnni => ALayout::Blocks(Second::Shifted),
-            Int8Kernel::Neon | Int8Kernel::Portable => ALayout::Blocks(Second::None),
-        }
-    }
-}
-
-impl fmt::Display for Int8Kernel {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-/// Errors of the int8 layer.
-#[derive(Debug, thiserror::Error)]
-pub enum Int8Error {
-    /// [`QuantLinear::with_kernel`] asked for a kernel this CPU cannot run.
-    #[error("int8 kernel {kernel} is not available on this machine: {reason}")]
-    Unsupported {
-        /// The kernel asked for.
-        kernel: Int8Kernel,
-        /// Why it cannot run.
-        reason: &'static str,
-    },
-}
-
-/// Feature detection per kernel.
-mod isa {
-    use super::Int8Kernel;
-
-    #[cfg(target_arch = "x86_64")]
-    pub(super) fn supported(k: Int8Kernel) -> Result<(), &'static str> {
-        use std::arch::x86_64::__cpuid_count;
-        let f = crate::cpu_features();
-        match k {
-            Int8Kernel::Portable => Ok(()),
-            Int8Kernel::Neon => Err("NEON sdot is an aarch64 kernel"),
-            Int8Kernel::Avx2 => f
-                .avx2_fma
-                .then_some(())
-                .ok_or("the CPU (or the OS) does not provide AVX2"),
-            Int8Kernel::AvxVnni => (f.avx2_fma && std::is_x86_feature_detected!("avxvnni"))
-                .then_some(())
-                .ok_or("the CPU does not report AVX-VNNI"),
-            Int8Kernel::Avx512Vnni => (f.avx512f && std::is_x86_feature_detected!("avx512vnni"))
-                .then_some(())
-                .ok_or("the CPU (or the OS) does not provide AVX-512F with AVX512-VNNI"),
-            Int8Kernel::Amx => {
-                // CPUID leaf 7 subleaf 0, EDX bit 25: AMX-INT8 (std's
-                // `is_x86_feature_detected!("amx-int8")` is not stable).
-                let max_leaf = __cpuid_count(0, 0).eax;
-                let int8 = max_leaf >= 7 && (__cpuid_count(7, 0).edx >> 25) & 1 == 1;
-                if !int8 {
-                    Err("the CPU does not report AMX-INT8")
-                } else if !f.amx_permitted {
-                    Err("the OS refused AMX tile permission (arch_prctl ARCH_REQ_XCOMP_PERM)")
-                } else if !f.avx2_fma {
-                    Err("the AMX kernel's packing needs AVX2")
-                } else {
-                    Ok(())
-                }
-            }
-        }
-    }
-
-    #[cfg(target_arch = "aarch64")]
-    pub(super) fn supported(k: Int8Kernel) -> Result<(), &'static str> {
-        match k {
-            Int8Kernel::Portable => Ok(()),
-            Int8Kernel::Neon => std::arch::is_aarch64_feature_detected!("dotprod")
-                .then_some(())
-                .ok_or("the CPU does not report the dotprod extension (sdot)"),
-            _ => Err("an x86-64 kernel"),
-        }
-    }
-
-    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
-    pub(super) fn supported(k: Int8Kernel) -> Result<(), &'static str> {
-        match k {
-            Int8Kernel::Portable => Ok(()),
-            _ => Err("not built for this architecture"),
-        }
+/// How the activations are laid out for an int8 kernel.
+fn layout(kernel: Kernel) -> ALayout {
+    match kernel {
+        Kernel::Int8Amx => ALayout::Tiles,
+        Kernel::Int8Avx2 => ALayout::Blocks(Second::Abs),
+        Kernel::Int8Avx512Vnni | Kernel::Int8AvxVnni => ALayout::Blocks(Second::Shifted),
+        _ => ALayout::Blocks(Second::None),
     }
 }
 
@@ -245,8 +114,8 @@ enum ALayout {
 /// max |x|))`, so `x[i] ~ q[i] * s` with `|x[i] - q[i] * s| <= s / 2` (up
 /// to one f32 rounding). An all-zero row gets scale 0 and zeros.
 ///
-/// This is exactly the quantization [`QuantLinear::forward`] applies to
-/// every input row (it uses this function). Rows must be finite: a NaN or
+/// This is exactly the quantization an int8 [`crate::PackedLinear`]
+/// applies to every input row (it uses this function). Rows must be finite: a NaN or
 /// infinity gives unspecified (but memory-safe) values.
 ///
 /// # Panics
@@ -323,19 +192,20 @@ pub fn quantize_weights(w: &[f32], k: usize, n: usize) -> (Vec<i8>, Vec<f32>) {
     (q, scales)
 }
 
-/// A linear layer `x @ w + b` with int8 weights packed once for one
-/// [`Int8Kernel`] (W8A8: see the [module docs](self)).
+/// A linear layer `x @ w + b` with int8 weights packed once for one int8
+/// [`Kernel`] (W8A8: see the [module docs](self)); the int8 weights of a
+/// [`crate::PackedLinear`].
 ///
 /// Weights are `[panel of 16 columns][k / 4][16][4]` bytes, padded to
 /// whole groups of four panels and to a multiple of 64 values of k: the
 /// vector kernels stream each panel linearly, and a panel's 16 groups of
 /// four k are exactly one AMX B tile.
-pub struct QuantLinear {
+pub(crate) struct QuantLinear {
     k: usize,
     n: usize,
     /// `k` padded to a multiple of [`KPAD`].
     kp: usize,
-    kernel: Int8Kernel,
+    kernel: Kernel,
     weights: AVec<i8>,
     /// Column scales, padded with zeros to whole groups.
     scales: Vec<f32>,
@@ -346,22 +216,13 @@ pub struct QuantLinear {
     bias: Vec<f32>,
 }
 
-impl fmt::Debug for QuantLinear {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("QuantLinear")
-            .field("k", &self.k)
-            .field("n", &self.n)
-            .field("kernel", &self.kernel)
-            .finish()
-    }
-}
-
 /// What a call reads.
 #[derive(Clone, Copy)]
 enum Input<'a> {
     /// f32 rows, quantized per row on the way in.
     F32(&'a [f32]),
     /// Already quantized rows (the integer core's tests).
+    #[cfg_attr(not(test), allow(dead_code))]
     I8(&'a [i8]),
 }
 
@@ -370,42 +231,26 @@ enum Output<'a> {
     /// `epi(acc * (row scale * column scale) + bias)`.
     F32(&'a mut [f32], Epilogue),
     /// The exact integer sums.
+    #[cfg_attr(not(test), allow(dead_code))]
     I32(&'a mut [i32]),
 }
 
 impl QuantLinear {
     /// Quantizes `w` (`[k, n]` row-major, `x @ w + b`) per output channel
     /// ([`quantize_weights`]) and packs it, with the optional f32 bias `b`
-    /// (`n` values), for [`Int8Kernel::best`].
+    /// (`n` values), for the int8 `kernel` (which the caller checked this
+    /// CPU runs).
     ///
     /// # Panics
-    /// If `k == 0`, `n == 0`, `k > MAX_K`, `w.len() != k * n` or
-    /// `b.len() != n` (programmer errors: shapes come from the model).
-    pub fn new(w: &[f32], b: Option<&[f32]>, k: usize, n: usize) -> Self {
-        Self::build(w, b, k, n, Int8Kernel::best())
-    }
-
-    /// As [`QuantLinear::new`] with an explicit kernel.
-    ///
-    /// # Errors
-    /// [`Int8Error::Unsupported`] if this CPU cannot run `kernel`.
-    ///
-    /// # Panics
-    /// As [`QuantLinear::new`].
-    pub fn with_kernel(
-        w: &[f32],
-        b: Option<&[f32]>,
-        k: usize,
-        n: usize,
-        kernel: Int8Kernel,
-    ) -> Result<Self, Int8Error> {
-        kernel
-            .supported()
-            .map_err(|reason| Int8Error::Unsupported { kernel, reason })?;
-        Ok(Self::build(w, b, k, n, kernel))
-    }
-
-    fn build(w: &[f32], b: Option<&[f32]>, k: usize, n: usize, kernel: Int8Kernel) -> Self {
+    /// If `k == 0`, `n == 0`, `k > MAX_K`, `w.len() != k * n`, `b.len() !=
+    /// n` (programmer errors: shapes come from the model) or `kernel` is
+    /// not an int8 kernel.
+    pub(crate) fn new(w: &[f32], b: Option<&[f32]>, k: usize, n: usize, kernel: Kernel) -> Self {
+        assert_eq!(
+            kernel.precision(),
+            crate::Precision::Int8,
+            "QuantLinear: {kernel} is not an int8 kernel"
+        );
         assert!(
             k > 0 && n > 0 && k <= MAX_K,
             "QuantLinear needs 0 < k <= {MAX_K} and n > 0, got k={k} n={n}"
@@ -437,7 +282,7 @@ impl QuantLinear {
                 dst[((panel * kq + p / 4) * NR + c) * 4 + p % 4] = q[p * n + j];
             }
         }
-        let shift = kernel.layout() == ALayout::Blocks(Second::Shifted);
+        let shift = layout(kernel) == ALayout::Blocks(Second::Shifted);
         let mut correction = vec![0i32; ncols];
         if shift {
             for (j, c) in correction[..n].iter_mut().enumerate() {
@@ -462,23 +307,8 @@ impl QuantLinear {
         }
     }
 
-    /// Input width.
-    pub fn k(&self) -> usize {
-        self.k
-    }
-
-    /// Output width.
-    pub fn n(&self) -> usize {
-        self.n
-    }
-
-    /// The kernel this layer runs.
-    pub fn kernel(&self) -> Int8Kernel {
-        self.kernel
-    }
-
     /// Bytes of packed weights (padding included).
-    pub fn weight_bytes(&self) -> usize {
+    pub(crate) fn weight_bytes(&self) -> usize {
         self.weights.len()
     }
 
@@ -493,7 +323,7 @@ impl QuantLinear {
     /// # Panics
     /// If `x.len() != m * k` or `out.len() != m * n`, or when called from
     /// inside a job of `pool`.
-    pub fn forward(&self, x: &[f32], m: usize, out: &mut [f32], pool: &Pool, epi: Epilogue) {
+    pub(crate) fn forward(&self, x: &[f32], m: usize, out: &mut [f32], pool: &Pool, epi: Epilogue) {
         assert_eq!(
             x.len(),
             m * self.k,
@@ -519,7 +349,8 @@ impl QuantLinear {
     /// # Panics
     /// If `a.len() != m * k` or `out.len() != m * n`, or when called from
     /// inside a job of `pool`.
-    pub fn gemm_i32(&self, a: &[i8], m: usize, out: &mut [i32], pool: &Pool) {
+    #[cfg(test)]
+    pub(crate) fn gemm_i32(&self, a: &[i8], m: usize, out: &mut [i32], pool: &Pool) {
         assert_eq!(
             a.len(),
             m * self.k,
@@ -546,7 +377,7 @@ impl QuantLinear {
             return;
         }
         let (k, kp) = (self.k, self.kp);
-        let layout = self.kernel.layout();
+        let layout = layout(self.kernel);
         let (rows_per_block, block_bytes) = match layout {
             ALayout::Blocks(Second::None) => (MR, MR * kp),
             ALayout::Blocks(_) => (MR, 2 * MR * kp),
@@ -663,7 +494,7 @@ impl QuantLinear {
     /// Per-thread set-up of a kernel (AMX: load the tile configuration).
     unsafe fn begin_thread(&self) {
         #[cfg(target_arch = "x86_64")]
-        if self.kernel == Int8Kernel::Amx {
+        if self.kernel == Kernel::Int8Amx {
             crate::amx::configure_tiles();
         }
     }
@@ -671,7 +502,7 @@ impl QuantLinear {
     /// Undoes [`QuantLinear::begin_thread`].
     unsafe fn end_thread(&self) {
         #[cfg(target_arch = "x86_64")]
-        if self.kernel == Int8Kernel::Amx {
+        if self.kernel == Kernel::Int8Amx {
             crate::amx::release_tiles();
         }
     }
@@ -693,7 +524,7 @@ impl QuantLinear {
     ) {
         let kq = self.kp / 4;
         let w = self.weights.as_ptr();
-        if self.kernel == Int8Kernel::Amx {
+        if self.kernel == Kernel::Int8Amx {
             let mut row = row0;
             while row < row1 {
                 let a = apack.add(row / MR_AMX * block_bytes) as *const i8;
@@ -704,10 +535,10 @@ impl QuantLinear {
             return;
         }
         let ukr: Ukr = match self.kernel {
-            Int8Kernel::Avx2 => avx2::UKR,
-            Int8Kernel::AvxVnni => avxvnni::UKR,
-            Int8Kernel::Avx512Vnni => avx512vnni::UKR,
-            Int8Kernel::Neon => neon::UKR,
+            Kernel::Int8Avx2 => avx2::UKR,
+            Kernel::Int8AvxVnni => avxvnni::UKR,
+            Kernel::Int8Avx512Vnni => avx512vnni::UKR,
+            Kernel::Int8Neon => neon::UKR,
             _ => portable::ukr,
         };
         let mut pq = 0;
@@ -825,6 +656,9 @@ fn pack_row(layout: ALayout, q: &[i8], kp: usize, r: usize, dst: &mut [u8]) {
         }
     }
 }
+
+#[cfg(test)]
+mod core_tests;
 
 #[cfg(test)]
 mod tests {

@@ -12,22 +12,11 @@
 //! 16 columns; `sdot v_acc.4s, v_w.16b, v_a.4b[r]` multiplies row `r`'s
 //! four bytes into four columns: 16 accumulators, 21 of 32 registers.
 
+// A `#[target_feature]` unsafe fn coerces to the `unsafe fn` pointer type.
 #[cfg(target_arch = "aarch64")]
-pub(super) const UKR: super::Ukr = ukr_entry;
+pub(super) const UKR: super::Ukr = ukr;
 #[cfg(not(target_arch = "aarch64"))]
 pub(super) const UKR: super::Ukr = super::portable::ukr;
-
-#[cfg(target_arch = "aarch64")]
-unsafe fn ukr_entry(
-    kq: usize,
-    a: *const u8,
-    a2: *const u8,
-    b: *const i8,
-    c: *mut i32,
-    first: bool,
-) {
-    ukr(kq, a, a2, b, c, first)
-}
 
 /// `acc += w . a.4b[R]` (`sdot` by element).
 #[cfg(target_arch = "aarch64")]

@@ -24,24 +24,28 @@ pub enum Mode {
     Exact,
     /// Packed bf16 weights and activations with f32 accumulation (AMX where present).
     Fast,
+    /// Packed int8 (W8A8) transformer blocks: int8 weights per output
+    /// channel, int8 activations per row, exact i32 sums.
+    Int8,
     /// candle's own matmul on the weights as stored: the plain baseline.
     Candle,
 }
 
 impl Mode {
     /// Every mode, in the order tables list them.
-    pub const ALL: [Mode; 3] = [Mode::Exact, Mode::Fast, Mode::Candle];
+    pub const ALL: [Mode; 4] = [Mode::Exact, Mode::Fast, Mode::Int8, Mode::Candle];
 
     /// The name used on the command line and in JSON.
     pub fn name(self) -> &'static str {
         match self {
             Mode::Exact => "exact",
             Mode::Fast => "fast",
+            Mode::Int8 => "int8",
             Mode::Candle => "candle",
         }
     }
 
-    /// Parses a command-line name (`exact`, `fast`, `candle`).
+    /// Parses a command-line name (`exact`, `fast`, `int8`, `candle`).
     pub fn parse(s: &str) -> Option<Mode> {
         Mode::ALL.into_iter().find(|m| m.name() == s)
     }
@@ -57,6 +61,10 @@ impl Mode {
             },
             Mode::Fast => MatmulBackend::Packed {
                 precision: Precision::Bf16,
+                threads,
+            },
+            Mode::Int8 => MatmulBackend::Packed {
+                precision: Precision::Int8,
                 threads,
             },
             Mode::Candle => MatmulBackend::Candle,
@@ -310,8 +318,8 @@ pub fn kernel_name(engine: &Engine) -> String {
         .map_or_else(|| "candle".to_string(), |k| k.to_string())
 }
 
-/// How far the fast mode's numbers are from the exact mode's on the same
-/// weights and windows (the two policy passes the engine runs).
+/// How far a faster mode's (fast or int8) numbers are from the exact mode's
+/// on the same weights and windows (the two policy passes the engine runs).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Accuracy {
     /// Windows compared.
@@ -320,16 +328,16 @@ pub struct Accuracy {
     pub max_abs_return_logit: f64,
     /// Max abs difference of the second pass's action logits.
     pub max_abs_action_logit: f64,
-    /// Max KL(exact || fast) of the return softmax (nats).
+    /// Max KL(exact || other mode) of the return softmax (nats).
     pub max_kl_return: f64,
-    /// Max KL(exact || fast) of the action softmax (nats).
+    /// Max KL(exact || other mode) of the action softmax (nats).
     pub max_kl_action: f64,
     /// Max KL of the sampled action distribution (top 50% of the logits,
     /// as the reference samples) over the windows where both modes keep the
     /// same actions.
     pub max_kl_action_top50: f64,
     /// Windows where the top-50% filter keeps different actions (two logits
-    /// straddle the median within the bf16 error; their KL is infinite).
+    /// straddle the median within the mode's error; their KL is infinite).
     pub top50_set_differs: usize,
 }
 

@@ -27,7 +27,11 @@ pub enum MatmulBackend {
     /// accumulation; AMX where the CPU has it). On AMX the agent step's
     /// attention (the policy passes) multiplies in bf16 too: queries,
     /// keys, softmax weights and values rounded, the softmax in f32;
-    /// without AMX it stays f32.
+    /// without AMX it stays f32. `Int8` is the int8 mode: the transformer
+    /// blocks' matmuls on int8 weights (per output channel) and
+    /// int8 activations (per row) with exact i32 sums; the patch
+    /// embedding, the heads, LayerNorm, softmax, attention and the residual
+    /// stream stay f32.
     Packed {
         /// Arithmetic of the matmuls.
         precision: Precision,

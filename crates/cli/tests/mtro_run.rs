@@ -1085,3 +1085,36 @@ fn done_when_breakout_50_episodes() {
         assert!(out.join("summary.md").exists());
     }
 }
+
+/// `--precision int8` runs end to end on the converted tiny checkpoint and
+/// the settings record it; a misspelt precision is refused naming the flag.
+#[test]
+fn int8_precision_runs_and_is_recorded() {
+    let d = tempfile::tempdir().unwrap();
+    let w = workspace_root().join("tests/fixtures/tiny/model.safetensors");
+    let out = d.path().join("out");
+    let o = mtro_run(&[
+        "--game",
+        "Pong",
+        "--strategy",
+        "mgdt",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "20",
+        "--precision",
+        "int8",
+        "--weights",
+        s(&w),
+        "--out",
+        s(&out),
+    ]);
+    ok(&o);
+    let sum = json(&out.join("summary.json"));
+    assert_eq!(sum["settings"]["precision"], "int8");
+    assert_eq!(row(&sum, "Pong", "mgdt")["n"], 1);
+    let bad = mtro_run(&["--game", "Pong", "--precision", "int4"]);
+    assert!(!bad.status.success());
+    let err = text(&bad.stderr);
+    assert!(err.contains("--precision") && err.contains("int8"), "{err}");
+}

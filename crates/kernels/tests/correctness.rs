@@ -386,13 +386,15 @@ fn repeated_calls_with_shrinking_m_stay_correct() {
             Epilogue::Store,
             &pool,
         );
-        let reference = if kernel.precision() == mgdt_kernels::Precision::F32 {
-            &case.exact
-        } else {
-            &case.rounded
+        // int8's own error is quantization's (tests/int8.rs bounds it);
+        // stale scratch would give errors of the order of the values.
+        let (reference, tol) = match kernel.precision() {
+            mgdt_kernels::Precision::F32 => (&case.exact, 1e-5),
+            mgdt_kernels::Precision::Bf16 => (&case.rounded, 1e-5),
+            mgdt_kernels::Precision::Int8 => (&case.exact, 2e-2),
         };
         let e = max_rel_err(&small, &reference[..m * case.n]);
-        assert!(e <= 1e-5, "{kernel}: m=5 after m=300 error {e:.3e}");
+        assert!(e <= tol, "{kernel}: m=5 after m=300 error {e:.3e}");
         assert_eq!(&small[..], &big[..m * case.n], "{kernel}: rows depend on m");
     }
 }

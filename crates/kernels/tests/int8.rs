@@ -325,3 +325,24 @@ fn staged_routes_equal_the_rows_route() {
         assert_eq!(got, want, "{kernel}");
     }
 }
+
+#[test]
+fn quantize_weights_follows_its_definition() {
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    let (k, n) = (300, 40);
+    let w = gaussian(&mut rng, k * n, 0.02);
+    let (q, t) = quantize_weights(&w, k, n);
+    for j in 0..n {
+        let max = (0..k).fold(0f32, |m, p| m.max(w[p * n + j].abs()));
+        assert_eq!(t[j], max / 127.0);
+        let mut top = 0i8;
+        for p in 0..k {
+            let (v, qv) = (w[p * n + j], q[p * n + j]);
+            let want = (v * (127.0 / max)).round_ties_even() as i8;
+            assert_eq!(qv, want, "({p}, {j})");
+            assert!((v - f32::from(qv) * t[j]).abs() <= 0.5001 * t[j]);
+            top = top.max(qv.abs());
+        }
+        assert_eq!(top, 127, "column {j} reaches the top level");
+    }
+}

@@ -370,8 +370,8 @@ impl QuantLinear {
 
     /// The driver: phase 1 quantizes and packs the activations block by
     /// block, phase 2 computes work units of `MC` rows x 64 columns (taken
-    /// dynamically, column group major so the threads share each group's
-    /// weights in cache), each finished and written once.
+    /// dynamically in the order of [`unit_at`], so the threads share each
+    /// group's weights in cache), each finished and written once.
     fn run(&self, input: Input<'_>, m: usize, output: Output<'_>, pool: &Pool) {
         if m == 0 {
             return;
@@ -460,7 +460,7 @@ impl QuantLinear {
                 if u >= units {
                     break;
                 }
-                let (g, rc) = (u / row_chunks, u % row_chunks);
+                let (g, rc) = unit_at(u, row_chunks, groups);
                 let (row0, row1) = (rc * MC, ((rc + 1) * MC).min(m));
                 if !started {
                     // SAFETY: the kernel was checked to run on this CPU.
@@ -610,6 +610,24 @@ impl QuantLinear {
     }
 }
 
+/// Row chunks per super block of [`unit_at`]: 768 rows, whose packed
+/// activations (at most 768 x 5120 x 2 bytes = 7.9 MB for the model) stay
+/// in a 32 MiB L3 while every column group passes over them.
+const SUPER_CHUNKS: usize = 8;
+
+/// Work unit `u` as (column group, row chunk): super blocks of
+/// [`SUPER_CHUNKS`] row chunks in turn, column group major inside each, so
+/// at large M the activations are read from cache once per group and the
+/// weights streamed once per super block (rather than all the packed rows
+/// once per column group).
+fn unit_at(u: usize, row_chunks: usize, groups: usize) -> (usize, usize) {
+    let sb = u / (SUPER_CHUNKS * groups);
+    let first = sb * SUPER_CHUNKS;
+    let chunks = SUPER_CHUNKS.min(row_chunks - first);
+    let rem = u - first * groups;
+    (rem / chunks, first + rem % chunks)
+}
+
 /// A vector micro-kernel: 4 rows (one packed block) x 16 columns (one
 /// panel) over `kq` groups of four k. `a` points at the block's signed
 /// bytes for the first group, `a2` at its second copy ([`Second`]), `b`
@@ -663,6 +681,21 @@ mod core_tests;
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn units_cover_every_pair_once() {
+        for (row_chunks, groups) in [(1, 1), (3, 5), (8, 2), (9, 4), (41, 20), (17, 1)] {
+            let mut seen = vec![false; row_chunks * groups];
+            for u in 0..row_chunks * groups {
+                let (g, rc) = unit_at(u, row_chunks, groups);
+                assert!(g < groups && rc < row_chunks, "{u}: ({g}, {rc})");
+                assert!(!seen[rc * groups + g], "{u}: ({g}, {rc}) twice");
+                seen[rc * groups + g] = true;
+            }
+        }
+        // Small M (one super block): column group major, as before.
+        assert_eq!(unit_at(5, 3, 4), (1, 2));
+    }
 
     #[test]
     fn quantize_row_avx2_matches_scalar() {

@@ -10,8 +10,10 @@
 //! on (`avx512`, `avx2` or `portable`: chosen from the CPU, not the
 //! kernel), because both decide the bits. The committed file was recorded
 //! on an AMD EPYC Zen 3 (AVX2 + FMA), so it holds `f32-avx2+avx2`,
-//! `f32-portable+avx2`, `bf16-avx2+avx2` and `bf16-portable+avx2`; the
-//! AVX-512 and AMX kernels, and every kernel on an AVX-512 or non-x86 CPU,
+//! `f32-portable+avx2`, `bf16-avx2+avx2`, `bf16-portable+avx2`,
+//! `int8-avx2+avx2` and `int8-portable+avx2` (the two int8 entries are
+//! equal: every int8 kernel gives the same bits); the AVX-512, VNNI and
+//! AMX kernels, and every kernel on an AVX-512 or non-x86 CPU,
 //! have no golden entry and are skipped with a message.
 //!
 //! Refactors of the engine must keep these bits; a change that means to

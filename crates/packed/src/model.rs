@@ -199,10 +199,9 @@ impl PackedModel {
 
 /// The kernel of the patch embedding and the heads for blocks on `kernel`:
 /// the same, except in int8 mode, where they stay f32. They are under 0.2%
-/// of a step's multiply-adds (200M: 196 x 1280 per patch row and 1280 x
-/// (120 + 18) per head row, against 10 x 19.7M per token in the blocks),
-/// so int8 would save nothing measurable, and keeping them f32 spares the
-/// raw pixels' and the logits' layers a quantization error.
+/// of a step's multiply-adds, so int8 saved no measurable time there, but
+/// it raised the 200M model's KL against exact mode by ~40%
+/// (`docs/benchmarks.md`).
 pub(crate) fn head_kernel(kernel: Kernel) -> Kernel {
     match kernel.precision() {
         Precision::Int8 => cpu_features().kernel_for(Precision::F32),

@@ -526,10 +526,10 @@ pub fn play(args: &RunArgs, plan: &Plan, stop: Arc<AtomicBool>) -> Result<Played
             media::frames_dir(out, snap.game.name, name, idx),
         );
         if record.gif_episodes.contains(&idx) && !gif.exists() && gif_out.exists() {
-            media::move_gif(&gif_out, &gif)?;
+            media::move_into_place(&gif_out, &gif)?;
         }
         if record.png_episodes.contains(&idx) && !png.exists() && png_out.exists() {
-            media::move_frames(&png_out, &png)?;
+            media::move_into_place(&png_out, &png)?;
         }
     }
 
@@ -625,13 +625,13 @@ pub fn play(args: &RunArgs, plan: &Plan, stop: Arc<AtomicBool>) -> Result<Played
                 };
                 // Media first: once an episode's line exists, so do its files.
                 if record.png_episodes.contains(&res.episode_index) {
-                    media::move_frames(
+                    media::move_into_place(
                         &record.png_dir(&job),
                         &media::frames_dir(out, res.game, kind.name(), res.episode_index),
                     )?;
                 }
                 if record.gif_episodes.contains(&res.episode_index) {
-                    media::move_gif(
+                    media::move_into_place(
                         &record.gif_path(&job),
                         &media::gif_path(out, res.game, kind.name(), res.episode_index),
                     )?;

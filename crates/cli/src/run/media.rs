@@ -31,23 +31,16 @@ pub fn gif_path(out: &Path, game: &str, strategy: &str, episode: u64) -> PathBuf
         .join(format!("{game}-{strategy}-{episode}.gif"))
 }
 
-/// Moves a finished frame folder into place (replacing one left by an
-/// earlier, interrupted attempt at the same episode).
-pub fn move_frames(from: &Path, to: &Path) -> Result<()> {
+/// Moves a finished recording (a GIF, or a frame folder) into place,
+/// replacing one left by an earlier, interrupted attempt at the same
+/// episode.
+pub fn move_into_place(from: &Path, to: &Path) -> Result<()> {
     if let Some(p) = to.parent() {
         std::fs::create_dir_all(p).with_context(|| format!("cannot create {}", p.display()))?;
     }
-    if to.exists() {
+    // rename replaces a file, but not a non-empty folder.
+    if to.is_dir() {
         std::fs::remove_dir_all(to).with_context(|| format!("cannot replace {}", to.display()))?;
-    }
-    std::fs::rename(from, to)
-        .with_context(|| format!("cannot move {} to {}", from.display(), to.display()))
-}
-
-/// Moves a finished GIF into place.
-pub fn move_gif(from: &Path, to: &Path) -> Result<()> {
-    if let Some(p) = to.parent() {
-        std::fs::create_dir_all(p).with_context(|| format!("cannot create {}", p.display()))?;
     }
     std::fs::rename(from, to)
         .with_context(|| format!("cannot move {} to {}", from.display(), to.display()))

@@ -340,32 +340,39 @@ fn two_games_two_strategies_writes_everything() {
     }
 }
 
+/// The converted tiny checkpoint runs end to end in exact and in int8 mode,
+/// and the settings record the precision.
 #[test]
 fn converted_tiny_checkpoint() {
     let d = tempfile::tempdir().unwrap();
     let w = workspace_root().join("tests/fixtures/tiny/model.safetensors");
-    let out = d.path().join("out");
-    let o = mtro_run(&[
-        "--game",
-        "Pong",
-        "--strategy",
-        "mgdt",
-        "--episodes",
-        "2",
-        "--max-steps",
-        "30",
-        "--weights",
-        s(&w),
-        "--out",
-        s(&out),
-    ]);
-    ok(&o);
-    assert!(!text(&o.stdout).contains("mean nothing"));
-    let sum = json(&out.join("summary.json"));
-    assert!(sum["warning"].is_null());
-    assert_eq!(sum["settings"]["weights"]["file"], "model.safetensors");
-    assert_eq!(row(&sum, "Pong", "mgdt")["n"], 2);
-    assert_eq!(lines(&out.join("episodes.jsonl")).len(), 2);
+    for precision in ["f32", "int8"] {
+        let out = d.path().join(precision);
+        let o = mtro_run(&[
+            "--game",
+            "Pong",
+            "--strategy",
+            "mgdt",
+            "--episodes",
+            "2",
+            "--max-steps",
+            "30",
+            "--precision",
+            precision,
+            "--weights",
+            s(&w),
+            "--out",
+            s(&out),
+        ]);
+        ok(&o);
+        assert!(!text(&o.stdout).contains("mean nothing"));
+        let sum = json(&out.join("summary.json"));
+        assert!(sum["warning"].is_null());
+        assert_eq!(sum["settings"]["weights"]["file"], "model.safetensors");
+        assert_eq!(sum["settings"]["precision"], precision);
+        assert_eq!(row(&sum, "Pong", "mgdt")["n"], 2);
+        assert_eq!(lines(&out.join("episodes.jsonl")).len(), 2);
+    }
 }
 
 /// Removes the fields of a summary that legitimately differ between runs
@@ -1121,35 +1128,11 @@ fn done_when_breakout_50_episodes() {
     }
 }
 
-/// `--precision int8` runs end to end on the converted tiny checkpoint and
-/// the settings record it; a misspelt precision is refused naming the flag.
+/// A misspelt precision is refused (exit 2) naming the flag and the values.
 #[test]
-fn int8_precision_runs_and_is_recorded() {
-    let d = tempfile::tempdir().unwrap();
-    let w = workspace_root().join("tests/fixtures/tiny/model.safetensors");
-    let out = d.path().join("out");
-    let o = mtro_run(&[
-        "--game",
-        "Pong",
-        "--strategy",
-        "mgdt",
-        "--episodes",
-        "1",
-        "--max-steps",
-        "20",
-        "--precision",
-        "int8",
-        "--weights",
-        s(&w),
-        "--out",
-        s(&out),
-    ]);
-    ok(&o);
-    let sum = json(&out.join("summary.json"));
-    assert_eq!(sum["settings"]["precision"], "int8");
-    assert_eq!(row(&sum, "Pong", "mgdt")["n"], 1);
+fn an_unknown_precision_is_refused() {
     let bad = mtro_run(&["--game", "Pong", "--precision", "int4"]);
-    assert!(!bad.status.success());
+    assert_eq!(bad.status.code(), Some(2));
     let err = text(&bad.stderr);
     assert!(err.contains("--precision") && err.contains("int8"), "{err}");
 }

@@ -16,7 +16,7 @@
 
 use std::fmt;
 
-use crate::Kernel;
+use crate::{Kernel, Precision};
 
 /// The environment variable that lists the instruction sets a test run
 /// requires: a comma-separated list of `amx`, `avx512`, `avx512vnni`,
@@ -160,6 +160,23 @@ pub fn skip_kernel_or_fail(kernel: Kernel, what: &str, reason: impl fmt::Display
         Some(isa) => skip_or_fail(isa, what, reason),
         None => panic!("{what}: the portable kernel {kernel} must run everywhere ({reason})"),
     }
+}
+
+/// The kernels of `precision` this CPU runs, in [`Kernel::ALL`]'s order;
+/// every other one goes through [`skip_kernel_or_fail`] as `<kernel>
+/// <what>`. The precision's portable kernel is always among them.
+pub fn runnable_kernels(precision: Precision, what: &str) -> Vec<Kernel> {
+    let mut v = Vec::new();
+    for k in Kernel::ALL
+        .into_iter()
+        .filter(|k| k.precision() == precision)
+    {
+        match crate::cpu_features().supports(k) {
+            Ok(()) => v.push(k),
+            Err(reason) => skip_kernel_or_fail(k, &format!("{k} {what}"), reason),
+        }
+    }
+    v
 }
 
 #[cfg(test)]

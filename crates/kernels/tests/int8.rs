@@ -9,7 +9,7 @@
 //! ([`mgdt_kernels::require_isa`]); the portable kernel never skips.
 
 use mgdt_kernels::int8::{quantize_row, quantize_weights};
-use mgdt_kernels::require_isa::skip_kernel_or_fail;
+use mgdt_kernels::require_isa::runnable_kernels;
 use mgdt_kernels::{
     cpu_features, gelu_tanh, Epilogue, Input, Kernel, KernelError, Output, PackedLinear, Pool,
     Precision, Staged,
@@ -25,13 +25,7 @@ fn int8_kernels() -> impl Iterator<Item = Kernel> {
 
 /// The int8 kernels this machine runs (the skipped ones reported).
 fn available() -> Vec<Kernel> {
-    let mut v = Vec::new();
-    for k in int8_kernels() {
-        match cpu_features().supports(k) {
-            Ok(()) => v.push(k),
-            Err(reason) => skip_kernel_or_fail(k, &format!("{k} layer test"), reason),
-        }
-    }
+    let v = runnable_kernels(Precision::Int8, "layer test");
     assert!(
         v.contains(&Kernel::Int8Portable),
         "the portable kernel must always run"

@@ -8,21 +8,12 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::{quantize_weights, QuantLinear, MAX_K};
-use crate::require_isa::skip_kernel_or_fail;
-use crate::{cpu_features, Kernel, Pool, Precision};
+use crate::require_isa::runnable_kernels;
+use crate::{Kernel, Pool, Precision};
 
 /// The int8 kernels this machine runs (the others reported as skipped).
 fn available(what: &str) -> Vec<Kernel> {
-    let mut v = Vec::new();
-    for k in Kernel::ALL
-        .into_iter()
-        .filter(|k| k.precision() == Precision::Int8)
-    {
-        match cpu_features().supports(k) {
-            Ok(()) => v.push(k),
-            Err(reason) => skip_kernel_or_fail(k, &format!("{k} {what}"), reason),
-        }
-    }
+    let v = runnable_kernels(Precision::Int8, what);
     assert!(
         v.contains(&Kernel::Int8Portable),
         "the portable kernel must always run"
